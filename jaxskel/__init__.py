@@ -11,4 +11,4 @@ __version__ = "0.1.0"
 
 from jaxskel.errors import InputError, JaxskelError
 from jaxskel.io import (LoadConfig, Mesh, Rig, Skeleton, Transform, load_mesh, normalize,
-                        read_rig_info, write_rig_info)
+                        import_rig, read_rig_info, save_mesh, write_rig_info)

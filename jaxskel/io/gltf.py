@@ -383,3 +383,49 @@ def read_gltf(path: str | os.PathLike) -> GltfImport:
       name += "_"
     names.append(name)
   return GltfImport(vertices, faces_all, names, positions, jparents, weights, len(skins))
+
+
+def import_rig(path: str | os.PathLike, *, clean: bool = True, cfg=None):
+  """Imports a skinned glTF/GLB as a welded mesh and a one-tree `Rig` with per-vertex weights.
+
+  With ``clean`` (the real-dev conversion rules, `jaxskel.io.rig.clean_forest`): unweighted
+  helper leaves (IK and pole targets) are dropped; in both cases extra roots of the joint forest
+  are re-parented to the nearest joint of the main tree, so the result is always one tree.
+
+  Returns (mesh, rig, report); report = {"dropped": [names], "reparented": [(child, parent)]}.
+  """
+  from jaxskel.io import meshes as meshes_mod
+  from jaxskel.io import rig as rig_mod
+
+  cfg = cfg or meshes_mod.LoadConfig()
+  path = os.fspath(path)
+  meshes_mod.check_file(path, cfg=cfg, formats=(".glb", ".gltf"))
+  g = read_gltf(path)
+  if not g.joint_names:
+    raise InputError(path, "has no skin: there is no rig to import")
+  if len(g.vertices) == 0 or len(g.faces) == 0:
+    raise InputError(path, "has a skin but no triangle mesh")
+  v, f, index = meshes_mod.weld(g.vertices, g.faces) if cfg.weld else (
+      g.vertices, g.faces, np.arange(len(g.vertices)))
+  w = np.zeros((len(v), len(g.joint_names)))
+  np.add.at(w, index, g.weights)
+  sums = w.sum(1, keepdims=True)
+  w = np.divide(w, sums, out=np.zeros_like(w), where=sums > 0)
+  import dataclasses as _dc
+  mesh = meshes_mod.check_mesh(v, f, path=path, cfg=_dc.replace(cfg, weld=False))
+  weighted = w.sum(0) > 0
+  bounds = np.stack([mesh.vertices.min(0), mesh.vertices.max(0)])
+  keep, parents, rep = rig_mod.clean_forest(g.joint_positions, g.joint_parents, weighted,
+                                            drop_helpers=clean, bounds=bounds,
+                                            names=g.joint_names)
+  new_index = np.full(len(parents), -1, np.int64)
+  new_index[keep] = np.arange(len(keep))
+  kept_parents = np.where(parents[keep] >= 0, new_index[np.maximum(parents[keep], 0)], -1)
+  skeleton = rig_mod.Skeleton(g.joint_positions[keep], kept_parents,
+                              tuple(g.joint_names[k] for k in keep))
+  weights = w[:, keep]
+  sums = weights.sum(1, keepdims=True)
+  weights = np.divide(weights, sums, out=np.zeros_like(weights), where=sums > 0)
+  report = {"dropped": [g.joint_names[j] for j in rep["dropped"]],
+            "reparented": [(g.joint_names[c], g.joint_names[p]) for c, p in rep["reparented"]]}
+  return mesh, rig_mod.Rig(skeleton, weights), report

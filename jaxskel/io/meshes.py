@@ -197,19 +197,13 @@ def _read_obj(path: str) -> tuple[np.ndarray, np.ndarray]:
   return np.asarray(verts, np.float64).reshape(-1, 3), _triangulate(polys)
 
 
-def load_mesh(path: str | os.PathLike, *, cfg: LoadConfig = LoadConfig()) -> Mesh:
-  """Reads a triangle mesh, checks it, and returns `Mesh(vertices, faces)`.
-
-  Raises `InputError` (one line, naming the file) for a missing, empty, corrupt or unsupported
-  file, NaN/infinite coordinates, out-of-range indices, no faces, only degenerate faces, or a
-  mesh beyond the configured size limits.
-  """
-  path = os.fspath(path)
+def check_file(path: str, *, cfg: LoadConfig = LoadConfig(), formats=MESH_FORMATS) -> str:
+  """Checks extension, existence, emptiness and size of a mesh file; returns the extension."""
   ext = os.path.splitext(path)[1].lower()
-  if ext not in MESH_FORMATS:
+  if ext not in formats:
     what = f"format {ext!r}" if ext else "a file without an extension"
-    raise InputError(path, f"unsupported mesh {what}; supported: "
-                     f"{', '.join(e[1:].upper() for e in MESH_FORMATS)} (convert FBX and others "
+    raise InputError(path, f"unsupported {what}; supported: "
+                     f"{', '.join(e[1:].upper() for e in formats)} (convert FBX and others "
                      "to GLB first, e.g. with Blender)")
   if not os.path.isfile(path):
     raise InputError(path, "no such file")
@@ -219,6 +213,18 @@ def load_mesh(path: str | os.PathLike, *, cfg: LoadConfig = LoadConfig()) -> Mes
   if size > cfg.max_bytes:
     raise InputError(path, f"file is {size / 2**20:.0f} MiB, over the limit of "
                      f"{cfg.max_bytes / 2**20:.0f} MiB (raise --max-bytes to allow it)")
+  return ext
+
+
+def load_mesh(path: str | os.PathLike, *, cfg: LoadConfig = LoadConfig()) -> Mesh:
+  """Reads a triangle mesh, checks it, and returns `Mesh(vertices, faces)`.
+
+  Raises `InputError` (one line, naming the file) for a missing, empty, corrupt or unsupported
+  file, NaN/infinite coordinates, out-of-range indices, no faces, only degenerate faces, or a
+  mesh beyond the configured size limits.
+  """
+  path = os.fspath(path)
+  ext = check_file(path, cfg=cfg)
   if ext in (".glb", ".gltf"):
     from jaxskel.io import gltf
 
@@ -268,3 +274,40 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray, *, path: str | None = No
   if float(np.max(v.max(0) - v.min(0))) <= 0:
     raise InputError(path, "all vertices coincide: the mesh has no extent")
   return Mesh(v, f)
+
+
+def format_obj(vertices: np.ndarray, faces: np.ndarray) -> str:
+  v = np.asarray(vertices, np.float64)
+  f = np.asarray(faces, np.int64) + 1
+  lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in v]
+  lines += [f"f {a} {b} {c}" for a, b, c in f]
+  return "\n".join(lines) + "\n"
+
+
+def format_off(vertices: np.ndarray, faces: np.ndarray) -> str:
+  v = np.asarray(vertices, np.float64)
+  f = np.asarray(faces, np.int64)
+  lines = ["OFF", f"{len(v)} {len(f)} 0"]
+  lines += [f"{x:.9g} {y:.9g} {z:.9g}" for x, y, z in v]
+  lines += [f"3 {a} {b} {c}" for a, b, c in f]
+  return "\n".join(lines) + "\n"
+
+
+def save_mesh(path: str | os.PathLike, mesh: Mesh) -> None:
+  """Writes a mesh as OBJ, OFF, PLY or STL (by extension), atomically."""
+  from jaxskel.io import atomic
+
+  path = os.fspath(path)
+  ext = os.path.splitext(path)[1].lower()
+  if ext == ".obj":
+    atomic.write_text(path, format_obj(*mesh))
+  elif ext == ".off":
+    atomic.write_text(path, format_off(*mesh))
+  elif ext in (".ply", ".stl"):
+    import trimesh
+
+    data = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(file_type=ext[1:])
+    atomic.write_bytes(path, data if isinstance(data, bytes) else data.encode())
+  else:
+    raise InputError(path, f"unsupported mesh output {ext or '(none)'!r}; supported: OBJ, OFF, "
+                     "PLY, STL (use `jaxskel bind` for a rigged GLB)")

@@ -1,0 +1,3 @@
+from jaxskel.cli import entry
+
+entry()

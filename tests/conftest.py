@@ -1,0 +1,32 @@
+"""Shared fixtures.  Real-data tests read ../shared (beside the checkout) and skip, with a reason,
+only when that folder is absent."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SHARED = Path(os.environ.get("JAXSKEL_SHARED", Path(__file__).resolve().parents[2] / "shared"))
+REAL_DEV = SHARED / "data" / "real-dev"
+REAL_DEV_NAMES = sorted(p.stem for p in (REAL_DEV / "originals").glob("*.glb")) if (
+    REAL_DEV / "originals").is_dir() else []
+
+
+@pytest.fixture
+def real_dev() -> Path:
+  if not (REAL_DEV / "originals").is_dir():
+    pytest.skip(f"real-dev data not found at {REAL_DEV} (the ../shared folder is absent)")
+  return REAL_DEV
+
+
+def real_dev_params():
+  """Parametrisation over the real-dev characters; one skipping case when the data is absent."""
+  return REAL_DEV_NAMES or ["<real-dev absent>"]
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+  return np.random.default_rng(0)
