@@ -24,11 +24,22 @@ def atomic_path(path: str | os.PathLike) -> Iterator[str]:
   os.close(fd)
   try:
     yield tmp
+    os.chmod(tmp, _target_mode(path))
     os.replace(tmp, path)
   except BaseException:
     with contextlib.suppress(FileNotFoundError):
       os.remove(tmp)
     raise
+
+
+def _target_mode(path: str) -> int:
+  """An existing file's mode, else the mode a plain open() would give (0o666 less the umask)."""
+  try:
+    return os.stat(path).st_mode & 0o7777
+  except FileNotFoundError:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
 
 
 def write_bytes(path: str | os.PathLike, data: bytes) -> None:

@@ -1,0 +1,99 @@
+"""The command line as a user meets it: help, version, reports, and one-line errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import jaxskel
+from jaxskel import cli
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def run(*args, cwd=None):
+  env = {k: v for k, v in os.environ.items() if k != "JAXSKEL_DEBUG"}
+  return subprocess.run([sys.executable, "-m", "jaxskel", *map(str, args)], capture_output=True,
+                        text=True, cwd=cwd, env=env, timeout=300)
+
+
+def assert_one_line_error(proc, *needles):
+  assert proc.returncode == 2, proc.stderr
+  assert "Traceback" not in proc.stderr
+  lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("jaxskel: error:")]
+  assert len(lines) == 1, proc.stderr
+  for needle in needles:
+    assert needle in lines[0], lines[0]
+
+
+def test_version_and_help():
+  proc = run("--version")
+  assert proc.returncode == 0 and proc.stdout.strip() == f"jaxskel {jaxskel.__version__}"
+  proc = run("--help")
+  assert proc.returncode == 0
+  for command in ("info", "convert", "bind"):
+    assert command in proc.stdout
+  for command in ("info", "convert", "bind"):
+    assert run(command, "--help").returncode == 0
+
+
+def test_info_reports_the_example(capsys):
+  assert cli.main(["info", str(EXAMPLES / "humanoid.obj"), "--json"]) == 0
+  report = json.loads(capsys.readouterr().out)
+  assert report["components"] == 17  # one capsule per bone and a head sphere
+  assert report["watertight"] is True
+  assert report["faces"] == 7552
+  assert report["volume"] > 0
+  assert cli.main(["info", str(EXAMPLES / "humanoid.obj")]) == 0
+  assert "watertight   yes" in capsys.readouterr().out
+
+
+def test_bad_inputs_one_line_exit_2(tmp_path):
+  (tmp_path / "empty.obj").write_bytes(b"")
+  (tmp_path / "garbage.glb").write_bytes(os.urandom(256))
+  (tmp_path / "nan.obj").write_text("v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n")
+  (tmp_path / "noface.obj").write_text("v 0 0 0\nv 1 0 0\n")
+  (tmp_path / "degenerate.obj").write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n")
+  (tmp_path / "range.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n")
+  (tmp_path / "model.fbx").write_bytes(b"Kaydara FBX Binary  \x00")
+  (tmp_path / "cycle_rig.txt").write_text(
+      "joints a 0 0 0\njoints b 0 1 0\njoints c 0 2 0\nroot a\nhier a b\nhier c b\nhier b c\n")
+  (tmp_path / "unknown_rig.txt").write_text("joints a 0 0 0\njoints b 0 1 0\nroot a\nhier q b\n")
+  cases = [
+      (("info", tmp_path / "empty.obj"), ["empty.obj", "empty file"]),
+      (("info", tmp_path / "garbage.glb"), ["garbage.glb", "corrupt"]),
+      (("info", tmp_path / "nan.obj"), ["nan.obj", "NaN"]),
+      (("info", tmp_path / "noface.obj"), ["no faces"]),
+      (("info", tmp_path / "degenerate.obj"), ["degenerate"]),
+      (("info", tmp_path / "range.obj"), ["out of range"]),
+      (("info", tmp_path / "model.fbx"), ["model.fbx", "OBJ, PLY, STL, OFF, GLB"]),
+      (("info", EXAMPLES / "humanoid.obj", "--max-faces", "100"), ["over the limit"]),
+      (("bind", EXAMPLES / "humanoid.obj", tmp_path / "cycle_rig.txt", "-o", tmp_path / "o.json"),
+       ["cycle_rig.txt"]),
+      (("bind", EXAMPLES / "humanoid.obj", tmp_path / "unknown_rig.txt", "-o",
+        tmp_path / "o.json"), ["unknown joint 'q'"]),
+      (("bind", EXAMPLES / "humanoid.obj", EXAMPLES / "humanoid_rig.txt", "-o",
+        tmp_path / "o.fbx"), ["unsupported output format"]),
+      (("convert", EXAMPLES / "humanoid.obj", "--rig-out", tmp_path / "r.txt"), ["supported"]),
+      (("info",), ["required"]),
+      (("frobnicate",), ["invalid choice"]),
+  ]
+  for args, needles in cases:
+    assert_one_line_error(run(*args), *needles)
+  # Nothing half-written was left behind.
+  assert not list(tmp_path.glob("o.*")) and not list(tmp_path.glob(".*partial*"))
+
+
+def test_convert_of_unrigged_glb(tmp_path):
+  import trimesh
+
+  trimesh.creation.box().export(tmp_path / "box.glb")
+  assert_one_line_error(run("convert", tmp_path / "box.glb", "--rig-out", tmp_path / "r.txt"),
+                        "has no skin")
+  assert not (tmp_path / "r.txt").exists()
