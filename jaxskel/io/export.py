@@ -6,8 +6,8 @@ JSON (``jaxskel-skeleton/1``)::
      "names": ["hips", ...], "root": 0, "confidence": [...]}      # confidence only if present
 
 BVH: one ROOT with 6 channels, every other joint 3 rotation channels, an End Site at each leaf,
-and one frame that reproduces the rest pose in importers that read the root's position channels
-as an absolute position (Blender, three.js): the root's position, then zeros.
+and one frame: the root's absolute position, then zeros, which is the rest pose in Blender's
+importer (``zero_motion=True`` writes all zeros, the rest pose for three.js's BVHLoader).
 
 GLB: the triangle mesh with area-weighted normals, one skin whose joint nodes mirror the parent
 tree (translation only), inverse bind matrices, and the top-4 skin weights per vertex.  The files
@@ -270,9 +270,19 @@ def _end_sites(skeleton: Skeleton, fraction: float) -> np.ndarray:
   return out
 
 
-def format_bvh(skeleton: Skeleton, *, name_prefix: str = "", end_site_fraction: float = 0.5
-               ) -> str:
-  """BVH text of the skeleton in its rest pose (one frame)."""
+def format_bvh(skeleton: Skeleton, *, name_prefix: str = "", end_site_fraction: float = 0.5,
+               zero_motion: bool = False) -> str:
+  """BVH text of the skeleton in its rest pose (one frame).
+
+  Args:
+    name_prefix: prepended to every joint name (e.g. to tell two characters apart in one scene).
+    end_site_fraction: End Site length as a fraction of the leaf's bone.
+    zero_motion: write the frame as all zeros.  By default the root's position channels hold
+      the root's absolute position, which is the rest pose for Blender's importer (it poses the
+      root at channels − OFFSET; all zeros would move the skeleton to the origin on frame 1).
+      three.js's BVHLoader instead adds the channels to the OFFSET, so it shows the rest pose
+      with ``zero_motion=True`` (and the root displaced by its own position without it).
+  """
   names = bvh_names(skeleton, name_prefix)
   j, p = skeleton.joints, skeleton.parents
   kids = [[] for _ in range(skeleton.num_joints)]
@@ -301,10 +311,9 @@ def format_bvh(skeleton: Skeleton, *, name_prefix: str = "", end_site_fraction: 
       lines += [f"{tab}\tEnd Site", f"{tab}\t{{", f"{tab}\t\tOFFSET {_vec(ends[k])}", f"{tab}\t}}"]
     stack.append(("close", k, depth))
     stack.extend(("open", c, depth + 1) for c in reversed(kids[k]))
-  # The root's position channels hold its absolute position: Blender's importer poses the root
-  # at (channels - OFFSET) and three.js's BVHLoader sets it to the channels, so zeros there would
-  # move the whole skeleton to the origin on frame 1.  Rotations are zero: the rest pose.
-  values = [_num(c) for c in j[skeleton.root]] + ["0.0"] * (3 + 3 * (skeleton.num_joints - 1))
+  # Rotations are zero: the rest pose.  Root position: see `zero_motion`.
+  root_position = [0.0, 0.0, 0.0] if zero_motion else j[skeleton.root]
+  values = [_num(c) for c in root_position] + ["0.0"] * (3 + 3 * (skeleton.num_joints - 1))
   lines += ["MOTION", "Frames: 1", f"Frame Time: {BVH_FRAME_TIME}", " ".join(values)]
   return "\n".join(lines) + "\n"
 
@@ -384,8 +393,7 @@ def top4_weights(weights: np.ndarray, vertices: np.ndarray | None = None,
     order = np.argsort(-pv, axis=1, kind="stable")
     idx[s:s + chunk, :k] = np.take_along_axis(part, order, 1)
     val[s:s + chunk, :k] = np.take_along_axis(pv, order, 1)
-  total = val.sum(1)
-  empty = ~(total > 0)
+  empty = ~(val[:, 0] > 0)
   if empty.any():
     if vertices is None or joints is None:
       raise InputError(None, f"{int(empty.sum())} vertices have no positive skin weight")
@@ -393,13 +401,14 @@ def top4_weights(weights: np.ndarray, vertices: np.ndarray | None = None,
     val[empty] = 0.0
     idx[empty, 0] = nearest_joint(np.asarray(vertices)[empty], joints)
     val[empty, 0] = 1.0
-    total = val.sum(1)
-  w32 = (val / total[:, None]).astype(np.float32)
+  # Scale each row by its largest weight first, so that huge weights cannot overflow the sum.
+  val /= val[:, :1]
+  w32 = (val / val.sum(1, keepdims=True)).astype(np.float32)
   # Keep the sum at 1 in float32: give the largest slot the remainder, then nudge by ulps.
   w32[:, 0] = (1.0 - w32[:, 1:].astype(np.float64).sum(1)).astype(np.float32)
   for _ in range(8):
     err = _seq_sum_f32(w32).astype(np.float64) - 1.0
-    bad = np.abs(err) > 1e-7
+    bad = np.abs(err) > 1.5e-7  # the validator allows 2e-7 per non-zero weight
     if not bad.any():
       break
     w32[bad, 0] = np.nextafter(w32[bad, 0], np.where(err[bad] > 0, -np.inf, np.inf)

@@ -1,0 +1,358 @@
+"""The volumetric stacked hourglass of Xu et al. (3DV 2019), supplementary "Architecture details".
+
+Layout is channels-last, ``(batch, x, y, z, channels)``.  The network::
+
+    stem:    ReLU(BN(Conv 5³, 5→8)) → ResBlock(8)                                  = S¹
+    module:  ReLU(BN(Conv 2³/2)) → ResBlock(16) → ReLU(BN(Conv 2³/2)) → ResBlock(24)
+             → ReLU(BN(Conv 2³/2)) → ResBlock(36)                   (88 → 44 → 22 → 11)
+             ⊕ control map (4 channels at 11³) → ResBlock(40)
+             → ResBlock(36) → ReLU(BN(ConvT 2³/2)) → ResBlock(24) → ReLU(BN(ConvT 2³/2))
+             → ResBlock(16) → ReLU(BN(ConvT 2³/2))                  (11 → 22 → 44 → 88)
+             each decoder level adds the encoder feature of the same size, processed by its own
+             ResBlock (the hourglass skip);
+    heads:   joint and bone: ResBlock(8→4) → Dropout(0.2, ReLU(BN(Conv 1³, 4→4))) → Conv 1³ 4→1
+    stack:   module k ≥ 2 takes [S¹, P_joint^(k-1), P_bone^(k-1)] (10 channels); the authors'
+             variant ("refine_first") feeds module 1's maps to every later module instead.
+
+A ResBlock is Conv 3³ → BN → ReLU → Conv 3³ → BN, plus the input (through Conv 3³ → BN when the
+channel count changes), then ReLU.
+
+`apply(params, state, volume, control, *, train, rng, cfg)` is the pure entry point: parameters
+and batch statistics are pytrees, the dropout key is an argument, and the function jit-compiles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+  """Hyper-parameters of the network (defaults: the paper's).
+
+  grid: input resolution (divisible by 8: three stride-2 levels).
+  num_modules: hourglass modules in the stack (1–4).
+  stem_features / encoder_features / control_features: widths (8; 16, 24, 36; 4).
+  head_features: width of the prediction branches (4).
+  dropout: dropout rate in the heads (0.2).
+  stacking: "previous" (paper: module k refines module k-1) or "refine_first" (authors' code:
+    every later module refines module 1's maps).
+  control: how the granularity scalar becomes the control map: "dense" (a learned linear map to
+    the full bottleneck map, position dependent) or "tile" (a learned 4-vector tiled over space).
+  use_control: False removes the granularity input (the paper's "no control" ablation).
+  in_channels: input channels (5: sdf, k1, k2, lsd, density; fewer for channel ablations).
+  conv_impl: convolution formulation, see `jaxskel.model.conv3d` ("xla" is lax's own 3D conv).
+  dtype: computation dtype ("float32" or "bfloat16"); parameters stay float32.
+  bn_momentum / bn_epsilon: BatchNorm running-average momentum and epsilon.
+  """
+
+  grid: int = 88
+  num_modules: int = 4
+  stem_features: int = 8
+  encoder_features: tuple[int, int, int] = (16, 24, 36)
+  control_features: int = 4
+  head_features: int = 4
+  dropout: float = 0.2
+  stacking: str = "previous"
+  control: str = "dense"
+  use_control: bool = True
+  in_channels: int = 5
+  conv_impl: str = "xla"
+  dtype: str = "float32"
+  bn_momentum: float = 0.9
+  bn_epsilon: float = 1e-5
+
+  def __post_init__(self):
+    if self.grid % 8:
+      raise ValueError(f"model grid {self.grid} is not divisible by 8")
+    if not 1 <= self.num_modules <= 8:
+      raise ValueError(f"num_modules {self.num_modules} outside 1..8")
+    if self.stacking not in ("previous", "refine_first"):
+      raise ValueError(f"stacking {self.stacking!r}: use 'previous' or 'refine_first'")
+    if self.control not in ("dense", "tile"):
+      raise ValueError(f"control {self.control!r}: use 'dense' or 'tile'")
+    if self.conv_impl not in CONV_IMPLS:
+      raise ValueError(f"conv_impl {self.conv_impl!r}: use one of {CONV_IMPLS}")
+
+
+CONV_IMPLS = ("xla", "slices", "im2col")
+
+
+# ------------------------------------------------------------------------------ convolutions
+
+
+def conv3d(x: Array, kernel: Array, *, stride: int = 1, padding: str = "SAME",
+           impl: str = "xla") -> Array:
+  """3D convolution, channels-last: x (B, X, Y, Z, Cin), kernel (kx, ky, kz, Cin, Cout).
+
+  Formulations (all compute the same function; tests check them against "xla"):
+    "xla":    lax.conv_general_dilated on the 5-D tensors.
+    "slices": a sum over the kx kernel planes of 2D convolutions over (y, z) on x-slices.
+    "im2col": patches gathered per output voxel, then one matrix multiply.
+  """
+  if impl == "xla":
+    return jax.lax.conv_general_dilated(
+        x, kernel, window_strides=(stride,) * 3, padding=padding,
+        dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
+  kx, ky, kz, cin, cout = kernel.shape
+  if padding == "SAME":
+    pads = [_same_pad(s, k, stride) for s, k in zip(x.shape[1:4], kernel.shape[:3])]
+  else:
+    pads = [(0, 0)] * 3
+  x = jnp.pad(x, ((0, 0), *pads, (0, 0)))
+  b, nx, ny, nz, _ = x.shape
+  ox, oy, oz = ((nx - kx) // stride + 1, (ny - ky) // stride + 1, (nz - kz) // stride + 1)
+  if impl == "slices":
+    out = None
+    for i in range(kx):
+      sl = x[:, i: i + stride * (ox - 1) + 1: stride]  # (B, ox, ny, nz, C)
+      y = jax.lax.conv_general_dilated(
+          sl.reshape(b * ox, ny, nz, cin), kernel[i], window_strides=(stride, stride),
+          padding="VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+      out = y if out is None else out + y
+    return out.reshape(b, ox, oy, oz, cout)
+  if impl == "im2col":
+    cols = []
+    for i in range(kx):
+      for j in range(ky):
+        for k in range(kz):
+          cols.append(x[:, i: i + stride * (ox - 1) + 1: stride,
+                        j: j + stride * (oy - 1) + 1: stride,
+                        k: k + stride * (oz - 1) + 1: stride])
+    patches = jnp.concatenate(cols, axis=-1)  # (B, ox, oy, oz, k³·Cin), tap-major
+    return patches @ kernel.reshape(kx * ky * kz * cin, cout)
+  raise ValueError(f"unknown conv impl {impl!r}")
+
+
+def _same_pad(size: int, k: int, stride: int) -> tuple[int, int]:
+  out = -(-size // stride)
+  total = max((out - 1) * stride + k - size, 0)
+  return total // 2, total - total // 2
+
+
+class Conv(nn.Module):
+  """A 3D convolution with a selectable formulation (`conv3d`)."""
+
+  features: int
+  kernel: int = 3
+  stride: int = 1
+  use_bias: bool = True
+  impl: str = "xla"
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    cin = x.shape[-1]
+    k = self.kernel
+    w = self.param("kernel", nn.initializers.he_normal(), (k, k, k, cin, self.features),
+                   jnp.float32)
+    y = conv3d(x.astype(self.dtype), w.astype(self.dtype), stride=self.stride, impl=self.impl)
+    if self.use_bias:
+      y = y + self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32).astype(
+          self.dtype)
+    return y
+
+
+class ConvTranspose(nn.Module):
+  """2³ transposed convolution with stride 2 (each input voxel writes a 2×2×2 block).
+
+  With kernel size equal to the stride there is no overlap, so it is exactly one matrix multiply
+  (Cin → 8·Cout) followed by a depth-to-space reshape, on every backend.
+  """
+
+  features: int
+  use_bias: bool = True
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    b, nx, ny, nz, cin = x.shape
+    w = self.param("kernel", nn.initializers.he_normal(), (cin, 2, 2, 2, self.features),
+                   jnp.float32)
+    y = x.astype(self.dtype) @ w.reshape(cin, 8 * self.features).astype(self.dtype)
+    y = y.reshape(b, nx, ny, nz, 2, 2, 2, self.features)
+    y = y.transpose(0, 1, 4, 2, 5, 3, 6, 7).reshape(b, 2 * nx, 2 * ny, 2 * nz, self.features)
+    if self.use_bias:
+      y = y + self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32).astype(
+          self.dtype)
+    return y
+
+
+# ------------------------------------------------------------------------------------ blocks
+
+
+class _Ctx(nn.Module):
+  """Base carrying the shared settings of every block."""
+
+  cfg: ModelConfig
+
+  @property
+  def dtype(self):
+    return jnp.bfloat16 if self.cfg.dtype == "bfloat16" else jnp.float32
+
+  def bn(self, train: bool, name: str | None = None):
+    return nn.BatchNorm(use_running_average=not train, momentum=self.cfg.bn_momentum,
+                        epsilon=self.cfg.bn_epsilon, dtype=self.dtype, param_dtype=jnp.float32,
+                        name=name)
+
+  def conv(self, features, kernel=3, stride=1, name=None):
+    return Conv(features, kernel, stride, use_bias=False, impl=self.cfg.conv_impl,
+                dtype=self.dtype, name=name)
+
+
+class ConvBNReLU(_Ctx):
+  features: int = 8
+  kernel: int = 3
+  stride: int = 1
+
+  @nn.compact
+  def __call__(self, x, train: bool):
+    x = self.conv(self.features, self.kernel, self.stride)(x)
+    return nn.relu(self.bn(train)(x))
+
+
+class ResBlock(_Ctx):
+  features: int = 8
+
+  @nn.compact
+  def __call__(self, x, train: bool):
+    y = self.conv(self.features)(x)
+    y = nn.relu(self.bn(train)(y))
+    y = self.conv(self.features)(y)
+    y = self.bn(train)(y)
+    if x.shape[-1] != self.features:
+      x = self.bn(train, name="skip_bn")(self.conv(self.features, name="skip_conv")(x))
+    return nn.relu(y + x)
+
+
+class Head(_Ctx):
+
+  @nn.compact
+  def __call__(self, x, train: bool):
+    f = self.cfg.head_features
+    x = ResBlock(self.cfg, f)(x, train)
+    x = Conv(f, 1, use_bias=False, impl="xla", dtype=self.dtype)(x)
+    x = nn.relu(self.bn(train)(x))
+    x = nn.Dropout(self.cfg.dropout, deterministic=not train)(x)
+    x = Conv(1, 1, use_bias=True, impl="xla", dtype=self.dtype)(x)
+    return x[..., 0].astype(jnp.float32)
+
+
+class Hourglass(_Ctx):
+  """One hourglass module: (B, G, G, G, C) features → (joint logits, bone logits)."""
+
+  @nn.compact
+  def __call__(self, x, control, train: bool):
+    cfg = self.cfg
+    f1, f2, f3 = cfg.encoder_features
+    e0 = x
+    e1 = ResBlock(cfg, f1)(ConvBNReLU(cfg, x.shape[-1], 2, 2)(e0, train), train)  # G/2
+    e2 = ResBlock(cfg, f2)(ConvBNReLU(cfg, f1, 2, 2)(e1, train), train)  # G/4
+    e3 = ResBlock(cfg, f3)(ConvBNReLU(cfg, f2, 2, 2)(e2, train), train)  # G/8
+    b = e3
+    if cfg.use_control:
+      b = jnp.concatenate([b, self.control_map(control, e3.shape[1:4]).astype(b.dtype)], -1)
+    b = ResBlock(cfg, b.shape[-1])(b, train)
+    d = ResBlock(cfg, f3)(b, train)
+    d = self.up(f2, d, train) + ResBlock(cfg, f2)(e2, train)
+    d = ResBlock(cfg, f2)(d, train)
+    d = self.up(f1, d, train) + ResBlock(cfg, f1)(e1, train)
+    d = ResBlock(cfg, f1)(d, train)
+    d = self.up(cfg.stem_features, d, train) + ResBlock(cfg, cfg.stem_features)(e0, train)
+    return Head(cfg, name="joint_head")(d, train), Head(cfg, name="bone_head")(d, train)
+
+  def up(self, features, x, train):
+    x = ConvTranspose(features, use_bias=False, dtype=self.dtype)(x)
+    return nn.relu(self.bn(train)(x))
+
+  def control_map(self, control, spatial):
+    c = jnp.asarray(control, jnp.float32).reshape(-1, 1)
+    f = self.cfg.control_features
+    if self.cfg.control == "dense":
+      m = nn.Dense(int(np.prod(spatial)) * f, name="control_dense")(c)
+      return m.reshape(-1, *spatial, f)
+    v = nn.Dense(f, name="control_dense")(c)
+    return jnp.broadcast_to(v[:, None, None, None, :], (c.shape[0], *spatial, f))
+
+
+class SkeletonNet(_Ctx):
+  """The stack.  Returns a list over modules of (joint_logits, bone_logits), each (B, G, G, G)."""
+
+  @nn.compact
+  def __call__(self, volume, control, train: bool = False):
+    cfg = self.cfg
+    x = ConvBNReLU(cfg, cfg.stem_features, 5, 1, name="stem_conv")(volume, train)
+    s1 = ResBlock(cfg, cfg.stem_features, name="stem_res")(x, train)
+    outputs = []
+    inp = s1
+    first = None
+    for m in range(cfg.num_modules):
+      joint, bone = Hourglass(cfg, name=f"module_{m}")(inp, control, train)
+      outputs.append((joint, bone))
+      probs = jnp.stack([jax.nn.sigmoid(joint), jax.nn.sigmoid(bone)], -1).astype(s1.dtype)
+      if first is None:
+        first = probs
+      prev = first if cfg.stacking == "refine_first" else probs
+      inp = jnp.concatenate([s1, prev], -1)
+    return outputs
+
+
+# ------------------------------------------------------------------------------ pure functions
+
+
+def init(rng: Array, *, cfg: ModelConfig, batch_size: int = 1) -> tuple[dict, dict]:
+  """Returns (params, state): the parameter pytree and the batch-statistics pytree."""
+  net = SkeletonNet(cfg)
+  g = cfg.grid
+  volume = jnp.zeros((batch_size, g, g, g, cfg.in_channels), jnp.float32)
+  control = jnp.zeros((batch_size,), jnp.float32)
+  variables = jax.jit(lambda r: net.init({"params": r}, volume, control, train=False))(rng)
+  return variables["params"], variables.get("batch_stats", {})
+
+
+def apply(params, state, volume: Array, control: Array, *, train: bool, rng: Array | None,
+          cfg: ModelConfig):
+  """Runs the network.  Returns (outputs, new_state); outputs is a list over modules of
+  (joint_logits, bone_logits), each (B, G, G, G) float32.  In inference (train=False) the state
+  is returned unchanged and `rng` may be None."""
+  net = SkeletonNet(cfg)
+  variables = {"params": params, "batch_stats": state}
+  if train:
+    outputs, updates = net.apply(variables, volume, control, train=True,
+                                 rngs={"dropout": rng}, mutable=["batch_stats"])
+    return outputs, updates["batch_stats"]
+  return net.apply(variables, volume, control, train=False), state
+
+
+def shapes(*, cfg: ModelConfig, batch_size: int = 1):
+  """Parameter and state shapes without allocating them (`jax.eval_shape`)."""
+  return jax.eval_shape(lambda r: init(r, cfg=cfg, batch_size=batch_size), jax.random.key(0))
+
+
+def describe(*, cfg: ModelConfig) -> str:
+  """A table of parameter shapes and counts per layer, and the total (for `jaxskel info`)."""
+  params, state = shapes(cfg=cfg)
+  rows = []
+  for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+    name = "/".join(str(getattr(k, "key", k)) for k in path)
+    rows.append((name, tuple(leaf.shape), int(np.prod(leaf.shape))))
+  total = sum(r[2] for r in rows)
+  n_state = sum(int(np.prod(l.shape)) for l in jax.tree_util.tree_leaves(state))
+  width = max(len(r[0]) for r in rows)
+  lines = [f"{'parameter':<{width}}  {'shape':<22} {'count':>9}"]
+  lines += [f"{n:<{width}}  {str(s):<22} {c:>9,}" for n, s, c in rows]
+  lines.append(f"{'total parameters':<{width}}  {'':<22} {total:>9,}")
+  lines.append(f"{'batch statistics':<{width}}  {'':<22} {n_state:>9,}")
+  return "\n".join(lines)
+
+
+def num_params(params) -> int:
+  return int(sum(np.prod(l.shape) for l in jax.tree_util.tree_leaves(params)))

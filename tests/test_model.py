@@ -1,0 +1,124 @@
+"""The hourglass network: shapes, purity, conv formulations against lax's own 3D convolution."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxskel import model
+from jaxskel.model import ModelConfig
+
+
+def np_conv3d(x, w, stride):
+  """Direct NumPy reference, SAME padding as XLA (extra padding at the end)."""
+  b, n, _, _, cin = x.shape
+  k = w.shape[0]
+  out_n = -(-n // stride)
+  total = max((out_n - 1) * stride + k - n, 0)
+  lo = total // 2
+  xp = np.pad(x, ((0, 0), (lo, total - lo), (lo, total - lo), (lo, total - lo), (0, 0)))
+  out = np.zeros((b, out_n, out_n, out_n, w.shape[-1]))
+  for i in range(k):
+    for j in range(k):
+      for l in range(k):
+        patch = xp[:, i: i + stride * out_n: stride, j: j + stride * out_n: stride,
+                   l: l + stride * out_n: stride]
+        out += patch @ w[i, j, l]
+  return out
+
+
+@pytest.mark.parametrize("impl", model.CONV_IMPLS)
+@pytest.mark.parametrize("k,stride", [(3, 1), (5, 1), (2, 2), (1, 1)])
+def test_conv_formulations_match_numpy(impl, k, stride, rng):
+  x = rng.normal(size=(2, 8, 8, 8, 3))
+  w = rng.normal(size=(k, k, k, 3, 4))
+  got = model.conv3d(jnp.asarray(x, jnp.float32), jnp.asarray(w, jnp.float32), stride=stride,
+                     impl=impl)
+  np.testing.assert_allclose(np.asarray(got), np_conv3d(x, w, stride), rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("impl", ["slices", "im2col"])
+def test_conv_gradients_match_xla(impl, rng):
+  x = jnp.asarray(rng.normal(size=(1, 6, 6, 6, 2)), jnp.float32)
+  w = jnp.asarray(rng.normal(size=(3, 3, 3, 2, 3)), jnp.float32)
+  f = lambda impl: jax.grad(lambda x, w: jnp.sum(jnp.sin(model.conv3d(x, w, impl=impl))),
+                            argnums=(0, 1))(x, w)
+  for a, b in zip(f("xla"), f(impl)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
+
+
+def test_transposed_conv_is_block_scatter(rng):
+  """Each input voxel writes kernel-weighted copies into its own 2×2×2 output block."""
+  conv = model.ConvTranspose(3, use_bias=False)
+  x = jnp.asarray(rng.normal(size=(1, 3, 3, 3, 2)), jnp.float32)
+  params = conv.init(jax.random.key(0), x)
+  y = np.asarray(conv.apply(params, x))
+  w = np.asarray(params["params"]["kernel"])  # (cin, 2, 2, 2, cout)
+  ref = np.zeros((1, 6, 6, 6, 3))
+  xn = np.asarray(x)
+  for i in range(3):
+    for j in range(3):
+      for k in range(3):
+        ref[0, 2 * i: 2 * i + 2, 2 * j: 2 * j + 2, 2 * k: 2 * k + 2] = np.einsum(
+            "c,cxyzo->xyzo", xn[0, i, j, k], w)
+  np.testing.assert_allclose(y, ref, rtol=1e-5, atol=1e-5)
+
+
+SMALL = ModelConfig(grid=16, num_modules=2, encoder_features=(8, 8, 8))
+
+
+def test_shapes_without_allocation_and_forward():
+  params_shape, state_shape = model.shapes(cfg=ModelConfig())  # the paper's 88³ network
+  n = model.num_params(params_shape)
+  assert 1_000_000 < n < 3_000_000
+  assert all(isinstance(l, jax.ShapeDtypeStruct) for l in jax.tree_util.tree_leaves(params_shape))
+  params, state = model.init(jax.random.key(0), cfg=SMALL)
+  vol = jnp.asarray(np.random.default_rng(0).normal(size=(2, 16, 16, 16, 5)), jnp.float32)
+  outs, new_state = model.apply(params, state, vol, jnp.array([0.02, 0.5]), train=True,
+                                rng=jax.random.key(1), cfg=SMALL)
+  assert len(outs) == 2 and all(o.shape == (2, 16, 16, 16) for pair in outs for o in pair)
+  # Training mode updates batch statistics; inference returns them unchanged and is pure.
+  changed = jax.tree_util.tree_map(lambda a, b: bool(jnp.any(a != b)), state, new_state)
+  assert any(jax.tree_util.tree_leaves(changed))
+  e1, s1 = model.apply(params, new_state, vol, jnp.array([0.02, 0.5]), train=False, rng=None,
+                       cfg=SMALL)
+  e2, _ = model.apply(params, new_state, vol, jnp.array([0.02, 0.5]), train=False, rng=None,
+                      cfg=SMALL)
+  assert s1 is new_state
+  np.testing.assert_array_equal(np.asarray(e1[-1][0]), np.asarray(e2[-1][0]))
+  # The granularity input changes the output; without control it cannot.
+  e3, _ = model.apply(params, new_state, vol, jnp.array([0.9, 0.1]), train=False, rng=None,
+                      cfg=SMALL)
+  assert float(jnp.max(jnp.abs(e3[-1][0] - e1[-1][0]))) > 0
+  print(model.describe(cfg=SMALL))
+
+
+def test_conv_impls_give_the_same_network():
+  params, state = model.init(jax.random.key(3), cfg=SMALL)
+  vol = jnp.asarray(np.random.default_rng(1).normal(size=(1, 16, 16, 16, 5)), jnp.float32)
+  ref, _ = model.apply(params, state, vol, jnp.array([0.1]), train=False, rng=None, cfg=SMALL)
+  for impl in ("slices", "im2col"):
+    cfg = ModelConfig(**{**SMALL.__dict__, "conv_impl": impl})
+    got, _ = model.apply(params, state, vol, jnp.array([0.1]), train=False, rng=None, cfg=cfg)
+    for (a, b), (c, d) in zip(ref, got):
+      np.testing.assert_allclose(np.asarray(c), np.asarray(a), rtol=1e-3, atol=1e-3)
+      np.testing.assert_allclose(np.asarray(d), np.asarray(b), rtol=1e-3, atol=1e-3)
+
+
+def test_config_variants():
+  no_control = ModelConfig(**{**SMALL.__dict__, "use_control": False, "num_modules": 1})
+  p, s = model.init(jax.random.key(0), cfg=no_control)
+  assert "control_dense" not in p["module_0"]
+  vol = jnp.ones((1, 16, 16, 16, 5))
+  a, _ = model.apply(p, s, vol, jnp.array([0.0]), train=False, rng=None, cfg=no_control)
+  b, _ = model.apply(p, s, vol, jnp.array([1.0]), train=False, rng=None, cfg=no_control)
+  np.testing.assert_array_equal(np.asarray(a[0][0]), np.asarray(b[0][0]))
+  first = ModelConfig(**{**SMALL.__dict__, "stacking": "refine_first", "num_modules": 3})
+  p3, _ = model.init(jax.random.key(0), cfg=first)
+  assert sorted(k for k in p3 if k.startswith("module_")) == ["module_0", "module_1", "module_2"]
+  with pytest.raises(ValueError, match="divisible by 8"):
+    ModelConfig(grid=20)
+  with pytest.raises(ValueError, match="conv_impl"):
+    ModelConfig(conv_impl="fast")
