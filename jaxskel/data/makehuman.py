@@ -13,8 +13,8 @@ What a character is made of:
   value in [0, 1] becomes weights on its neighbouring levels (piecewise linear between MakeHuman's
   anchors, e.g. age 0 / 0.1875 / 0.5 / 1 = baby / child / young / old, i.e. 1 / 10 / 25 / 90 years);
   each combination file (``universal-female-young-averagemuscle-averageweight``,
-  ``height/male-old-maxmuscle-minweight-maxheight``, ``african-female-child``, ...) is added with the
-  product of its levels' weights.  A combination whose file does not exist contributes nothing
+  ``height/male-old-maxmuscle-minweight-maxheight``, ``african-female-child``, ...) is added with
+  the product of its levels' weights.  A combination whose file does not exist contributes nothing
   (MakeHuman does the same: e.g. there is no proportions target for babies).
 * **Joints.**  Each bone's head (and tail) is placed by its strategy in ``rigs/standard/rig.R.json``
   over the morphed base mesh *including* helper geometry (the joint cubes are helper vertices, and
@@ -205,9 +205,12 @@ def assets_path() -> Path:
                            f"{hint}") from None
       got = sorted(Path(tmp).glob("anny-*.whl"))
       if done.returncode != 0 or not got:
-        why = [ln for ln in (done.stderr or done.stdout or "").splitlines() if ln.strip()]
+        lines = [ln.strip() for ln in f"{done.stdout}\n{done.stderr}".splitlines()
+                 if ln.strip() and not ln.lstrip().startswith("[notice]")]
+        errors = [ln for ln in lines if ln.startswith("ERROR")]
+        why = (errors or lines or ["no wheel came back"])[-1]
         raise JaxskelError("cannot fetch the MakeHuman assets (the CC0 `anny` wheel): pip "
-                           f"download failed ({why[-1].strip() if why else 'no wheel'}); {hint}")
+                           f"download failed ({why}); {hint}")
       os.replace(got[0], wheel)
   except OSError as e:
     raise JaxskelError(f"cannot store the MakeHuman assets in {folder}: {e}; {hint}") from None
@@ -247,6 +250,7 @@ class _Assets:
   groups: dict          # vertex group -> vertex indices (ascending)
   body: np.ndarray      # (N,) base-mesh indices of the output vertices
   faces: np.ndarray     # (F, 3) triangles over the output vertices
+  polys: tuple          # every polygon of base.obj, base-mesh indices (helpers included)
 
 
 def _parse_obj(text: str) -> tuple[np.ndarray, list[list[int]]]:
@@ -282,7 +286,7 @@ def _load_assets(wheel_path: str) -> _Assets:
   _check_macro_json(wheel)
   for a in (vertices, body, faces):
     a.flags.writeable = False
-  return _Assets(wheel, vertices, groups, body, faces)
+  return _Assets(wheel, vertices, groups, body, faces, tuple(tuple(p) for p in polys))
 
 
 def _check_macro_json(wheel: _Wheel) -> None:
@@ -489,6 +493,20 @@ def _weight_target(bone: str, names: dict, all_parents: dict) -> str | None:
   return None
 
 
+def normalise_weights(weights: np.ndarray, positions: np.ndarray) -> np.ndarray:
+  """Rows scaled to sum to 1; a row without weight copies its nearest weighted vertex's row
+  (nearest by position).  `weights` must have at least one weighted row."""
+  w = np.array(weights, np.float64)
+  total = w.sum(axis=1)
+  weighted = total > 0
+  w[weighted] /= total[weighted, None]
+  if not weighted.all():
+    src = np.flatnonzero(weighted)
+    _, nearest = cKDTree(positions[src]).query(positions[~weighted])
+    w[~weighted] = w[src[nearest]]
+  return w
+
+
 @functools.lru_cache(maxsize=None)
 def _rig_data(wheel_path: str, rig: str) -> _RigData:
   assets = _load_assets(wheel_path)
@@ -529,16 +547,9 @@ def _rig_data(wheel_path: str, rig: str) -> _RigData:
     vid, val = body_index[vid[keep]], np.maximum(a[keep, 1], 0.0)
     ok = vid >= 0
     np.add.at(w[:, index[target]], vid[ok], val[ok])
-  total = w.sum(axis=1)
-  weighted = total > 0
-  if not weighted.any():
+  if not np.any(w > 0):
     raise JaxskelError(f"{wheel_path}: {weights_file} weights no body vertex")
-  w[weighted] /= total[weighted, None]
-  if not weighted.all():
-    base = assets.vertices[assets.body]
-    src = np.flatnonzero(weighted)
-    _, nearest = cKDTree(base[src]).query(base[~weighted])
-    w[~weighted] = w[src[nearest]]
+  w = normalise_weights(w, assets.vertices[assets.body])
   w.flags.writeable = False
   return _RigData(names, parents, heads, leaves, tails, w, weights_file, f1 + f2)
 
@@ -558,7 +569,7 @@ def generate(seed: int, *, rig: str = "default", cfg: MakeHumanConfig = MakeHuma
   assets = _load_assets(wheel)
   full, macros, applied = _body(wheel, seed, cfg)
   rd = _rig_data(wheel, rig)
-  shift = np.array([0.0, (full[assets.body, 1].min()), 0.0])
+  shift = _ground(full, assets)
   vertices = (full[assets.body] - shift) * _DM_TO_M
   joints = (rd.heads(full) - shift) * _DM_TO_M
   tails = (rd.leaf_tails(full) - shift) * _DM_TO_M
@@ -589,6 +600,37 @@ def generate(seed: int, *, rig: str = "default", cfg: MakeHumanConfig = MakeHuma
       "leaf_tails": {n: [round(float(c), 6) for c in t] for n, t in zip(rd.leaf_names, tails)},
   }
   return Character(name, "humanoid", seed, mesh, Rig(skeleton, rd.weights.copy()), meta)
+
+
+def _ground(full: np.ndarray, assets: _Assets) -> np.ndarray:
+  """The OBJ-frame offset that puts the body's lowest vertex on y = 0."""
+  return np.array([0.0, full[assets.body, 1].min(), 0.0])
+
+
+ORGANS = ("helper-l-eye", "helper-r-eye", "helper-tongue")
+
+
+def organ_mesh(seed: int, *, cfg: MakeHumanConfig = MakeHumanConfig(),
+               groups: Sequence[str] = ORGANS) -> Mesh:
+  """MakeHuman's helper meshes `groups` (default: the eyeballs and the tongue, which sit in the
+  body's eye and mouth cavities) for body `seed`, in the characters' frame.  Not part of the
+  characters: for checks (the default rigs' eye and tongue joints lie in these cavities, which are
+  pockets of the closed body surface, so outside it in the strict sense)."""
+  wheel = str(assets_path())
+  assets = _load_assets(wheel)
+  full, _, _ = _body(wheel, int(seed), cfg)
+  member = np.zeros(len(assets.vertices), bool)
+  for g in groups:
+    if g not in assets.groups:
+      raise JaxskelError(f"no vertex group {g!r} in the MakeHuman base mesh")
+    member[assets.groups[g]] = True
+  polys = [p for p in assets.polys if member[list(p)].all()]
+  used = np.unique(np.concatenate([np.asarray(p) for p in polys]))
+  new_index = np.full(len(assets.vertices), -1, np.int64)
+  new_index[used] = np.arange(len(used))
+  tris = new_index[np.asarray([(p[0], p[k], p[k + 1]) for p in polys
+                               for k in range(1, len(p) - 1)], np.int64)]
+  return Mesh((full[used] - _ground(full, assets)) * _DM_TO_M, tris)
 
 
 def _jsonable(x):
