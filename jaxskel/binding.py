@@ -6,7 +6,9 @@ set of segments from j to each of its children (the glTF convention: a joint's t
 the bone that starts at it); a leaf joint's bone is the point at the joint.  Each vertex i is
 attached to its nearest bone among those it can *see* (the segment from the vertex to its closest
 point on the bone does not cross the mesh), at distance d_i, with heat H_ii = c / d_i² and
-p_i = 1 for that bone (an equal share when several bones tie).  The weights w_j of every joint
+p_i = 1 for that bone (an equal share when several bones tie, except that the tie beyond a
+chain's end between the parent's bone and the leaf's point goes to the leaf: see
+`BindConfig.leaf_tips`).  The weights w_j of every joint
 solve the screened Poisson problem
 
     (L + M H) w_j = M H p_j
@@ -59,6 +61,10 @@ class BindConfig:
   tie_tolerance: bones whose distance is within this relative tolerance of the nearest visible
     bone's share p_i equally (a vertex nearest to a joint is equidistant to the bone ending there
     and the bone starting there).
+  leaf_tips: a leaf joint's bone is only a point, so every vertex beyond a chain's end is as near
+    to the parent's bone (at its end) as to the leaf; Baran's equal share would give the parent
+    half of the leaf's territory (half a fingertip, half the top of the head).  True gives such
+    ties to the leaf alone; False keeps the equal share.
   min_weight: weights below this are set to 0 before renormalising (the largest weight of a row
     is always kept).
   chunk_elements: bound on the size of the vertex × segment arrays built at once (memory).
@@ -70,6 +76,7 @@ class BindConfig:
   visibility_candidates: int = 4
   visibility_tolerance: float = 1e-3
   tie_tolerance: float = 1e-4
+  leaf_tips: bool = True
   min_weight: float = 0.01
   chunk_elements: int = 1 << 20
 
@@ -119,13 +126,14 @@ def bind_skin(vertices: np.ndarray, faces: np.ndarray, skeleton: Skeleton, *,
   k = min(int(cfg.visibility_candidates), num_joints)
   cand, cand_d, cand_q = _nearest_bones(v, bones, k, int(cfg.chunk_elements))
 
+  tips = (_leaves(skeleton)[cand], cand_q) if cfg.leaf_tips else None
   # Nearest-bone ties (visibility ignored), used by the fallbacks.
-  near_share = _tie_shares(cand_d, np.ones_like(cand_d, bool), cfg.tie_tolerance, diag)
+  near_share = _tie_shares(cand_d, np.ones_like(cand_d, bool), cfg.tie_tolerance, diag, tips)
   if cfg.visibility:
     visible = _visible_candidates(v, f, cand_d, cand_q, cfg, diag)
   else:
     visible = np.ones_like(cand_d, bool)
-  share = _tie_shares(cand_d, visible, cfg.tie_tolerance, diag)
+  share = _tie_shares(cand_d, visible, cfg.tie_tolerance, diag, tips)
   seen = share.sum(1) > 0
   d = np.where(seen, np.where(visible, cand_d, np.inf).min(1, initial=np.inf), 0.0)
 
@@ -157,14 +165,35 @@ def bind_skin(vertices: np.ndarray, faces: np.ndarray, skeleton: Skeleton, *,
   return _sparsify(weights, int(cfg.max_influences), float(cfg.min_weight))[index]
 
 
-def nearest_bone_weights(vertices: np.ndarray, skeleton: Skeleton) -> np.ndarray:
-  """One-hot N × J weights: each vertex fully bound to the joint whose bone is nearest (ties go to
-  the lower joint index).  A baseline for comparisons, not a binding an artist would want."""
+def nearest_bone_weights(vertices: np.ndarray, skeleton: Skeleton, *,
+                         leaf_tips: bool = True) -> np.ndarray:
+  """One-hot N × J weights: each vertex fully bound to the joint whose bone is nearest.
+
+  Bones are as in `bind_skin`; with ``leaf_tips`` a vertex beyond a chain's end (equally near
+  the parent's bone end and the leaf's point) goes to the leaf, other exact ties to the joint
+  listed first by distance then index.  A baseline for comparisons, not a binding an artist
+  would want.
+  """
   v, _ = _check_mesh(vertices, np.zeros((0, 3), np.int64))
-  cand, _, _ = _nearest_bones(v, _bone_segments(skeleton), 1, BindConfig().chunk_elements)
+  if not isinstance(skeleton, Skeleton):
+    raise InputError(None, f"nearest_bone_weights needs a Skeleton, got {type(skeleton).__name__}")
   out = np.zeros((len(v), skeleton.num_joints))
-  out[np.arange(len(v)), cand[:, 0]] = 1.0
+  if len(v) == 0:
+    return out
+  k = min(BindConfig.visibility_candidates, skeleton.num_joints)
+  cand, cand_d, cand_q = _nearest_bones(v, _bone_segments(skeleton), k,
+                                        BindConfig.chunk_elements)
+  tips = (_leaves(skeleton)[cand], cand_q) if leaf_tips else None
+  share = _tie_shares(cand_d, np.ones_like(cand_d, bool), BindConfig.tie_tolerance,
+                      _diagonal(v, skeleton.joints), tips)
+  out[np.arange(len(v)), cand[np.arange(len(v)), np.argmax(share > 0, axis=1)]] = 1.0
   return out
+
+
+def _leaves(sk: Skeleton) -> np.ndarray:
+  is_leaf = np.ones(sk.num_joints, bool)
+  is_leaf[sk.parents[sk.parents >= 0]] = False
+  return is_leaf
 
 
 # ----------------------------------------------------------------------------------- geometry
@@ -275,11 +304,27 @@ def _argsort_rows(dist: np.ndarray, joint: np.ndarray) -> np.ndarray:
   return np.take_along_axis(order, by_d, 1)
 
 
-def _tie_shares(cand_d: np.ndarray, ok: np.ndarray, tol: float, diag: float) -> np.ndarray:
+def _tie_shares(cand_d: np.ndarray, ok: np.ndarray, tol: float, diag: float,
+                tips: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
   """N × k shares of p_i over the candidates: equal among the usable candidates within `tol`
-  (relative) of the nearest usable one; rows without a usable candidate are all 0."""
+  (relative) of the nearest usable one; rows without a usable candidate are all 0.
+
+  With ``tips = (is_leaf, closest)`` (N × k booleans, N × k × 3 points), a tied leaf joint takes
+  the tie from the tied bones whose closest point is that leaf's own position (the parent's bone
+  clamped at its end).
+  """
   dmin = np.where(ok, cand_d, np.inf).min(1, initial=np.inf)
   tie = ok & (cand_d <= dmin[:, None] * (1 + tol) + 1e-12 * diag)
+  if tips is not None:
+    is_leaf, closest = tips
+    leaf_tie = tie & is_leaf
+    lose = np.zeros_like(tie)
+    for a in range(tie.shape[1]):
+      for b in range(tie.shape[1]):
+        if a != b:
+          same = np.abs(closest[:, a] - closest[:, b]).max(1) <= 1e-9 * diag
+          lose[:, b] |= leaf_tie[:, a] & ~is_leaf[:, b] & same
+    tie &= ~lose
   count = tie.sum(1, keepdims=True)
   return np.divide(tie, count, out=np.zeros(tie.shape), where=count > 0)
 
@@ -333,69 +378,117 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 class _SegmentTester:
   """Whether segments from mesh vertices to points cross the mesh's triangles.
 
-  Candidate triangles come from an r-tree of triangle bounds, queried with the bounding boxes of
-  short pieces of each segment (a long diagonal segment's own box would hold far more triangles
-  than the segment passes near), then an exact vectorised Möller–Trumbore test.  Triangles
-  incident to a segment's vertex never block it.
+  A uniform grid of cells about as wide as the median triangle lists the triangles whose bounding
+  box overlaps each cell.  A segment is cut into pieces no longer than a cell, so each piece's
+  bounding box covers at most 2 × 2 × 2 cells; the triangles listed there are the candidates for
+  an exact, vectorised Möller–Trumbore test.  Triangles incident to a segment's vertex never
+  block it.  (trimesh's pure-numpy ray intersector clips infinite rays to the mesh bounds, and an
+  r-tree query costs tens of microseconds; both were several times slower on 20k faces.)
   """
 
-  _CHUNK = 8192  # segment pieces per r-tree query
+  _CHUNK = 16384  # segment pieces per batch
+  _OFFSETS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
 
   def __init__(self, v: np.ndarray, f: np.ndarray, diag: float):
     self.v = v
+    self.cells = None
     tri = v[f] if len(f) else np.zeros((0, 3, 3))
     e1 = tri[:, 1] - tri[:, 0]
     e2 = tri[:, 2] - tri[:, 0]
     ok = np.linalg.norm(_cross(e1, e2), axis=1) > 1e-12 * diag * diag
     self.f, self.p0, self.e1, self.e2 = f[ok], tri[ok, 0], e1[ok], e2[ok]
     self.scale = np.linalg.norm(self.e1, axis=1) * np.linalg.norm(self.e2, axis=1)
-    self.tree = None
-    if len(self.f):
-      from rtree import index  # deferred: only visibility needs it
+    tri = tri[ok]
+    if len(tri) == 0:
+      return
+    self.pad = 1e-9 * diag
+    lo, hi = tri.min(1) - self.pad, tri.max(1) + self.pad
+    self.origin = lo.min(0)
+    h = max(float(np.median((hi - lo).max(1))), 1e-5 * diag)
+    while True:  # coarser cells when big triangles would be listed in too many
+      i0 = np.floor((lo - self.origin) / h).astype(np.int64)
+      i1 = np.floor((hi - self.origin) / h).astype(np.int64)
+      span = i1 - i0 + 1
+      count = span.prod(1)
+      if count.sum() <= 32 * len(tri):
+        break
+      h *= 1.5
+    self.h = h
+    self.dims = i1.max(0) + 1
+    tri_of = np.repeat(np.arange(len(tri)), count)
+    local = np.arange(len(tri_of)) - np.repeat(np.cumsum(count) - count, count)
+    sx, sy = span[tri_of, 0], span[tri_of, 1]
+    cell = self._linear(i0[tri_of] + np.stack([local % sx, (local // sx) % sy, local // (sx * sy)],
+                                              axis=1))
+    order = np.argsort(cell, kind="stable")
+    self.tris = tri_of[order]
+    self.cells, self.starts, self.counts = np.unique(cell[order], return_index=True,
+                                                     return_counts=True)
 
-      props = index.Property()
-      props.dimension = 3
-      t = tri[ok]
-      lo, hi = t.min(1), t.max(1)
-      pad = 1e-9 * diag
-      self.tree = index.Index((np.arange(len(t)), lo - pad, hi + pad), properties=props,
-                              interleaved=True)
-      # Pieces a few triangles long.
-      self.piece = max(4.0 * float(np.median((hi - lo).max(1))), 1e-6 * diag)
+  def _linear(self, c: np.ndarray) -> np.ndarray:
+    return (c[:, 0] * self.dims[1] + c[:, 1]) * self.dims[2] + c[:, 2]
 
   def blocked(self, vid: np.ndarray, target: np.ndarray, tol_abs: float) -> np.ndarray:
     out = np.zeros(len(vid), bool)
-    if self.tree is None or len(vid) == 0:
+    if self.cells is None or len(vid) == 0:
       return out
     origin = self.v[vid]
-    length = np.linalg.norm(target - origin, axis=1)
-    pieces = np.clip(np.ceil(length / self.piece), 1, 256).astype(np.int64)
+    dvec = target - origin
+    # Only the part of a segment inside the grid's box can meet a triangle.
+    box_lo = self.origin - self.pad
+    box_hi = self.origin + self.dims * self.h + self.pad
+    with np.errstate(divide="ignore", invalid="ignore"):
+      ta, tb = (box_lo - origin) / dvec, (box_hi - origin) / dvec
+    flat = dvec == 0
+    within = (origin >= box_lo) & (origin <= box_hi)
+    t_in = np.where(flat, np.where(within, -np.inf, np.inf), np.minimum(ta, tb)).max(1)
+    t_out = np.where(flat, np.where(within, np.inf, -np.inf), np.maximum(ta, tb)).min(1)
+    t0, t1 = np.maximum(t_in, 0.0), np.minimum(t_out, 1.0)
+    span = (t1 - t0) * np.linalg.norm(dvec, axis=1)
+    pieces = np.where(t1 >= t0, np.maximum(np.ceil(span / self.h), 1), 0).astype(np.int64)
     ends = np.cumsum(pieces)
     lo = 0
-    while lo < len(vid):  # chunks of about _CHUNK pieces
+    while lo < len(vid):  # batches of about _CHUNK pieces
       hi = max(lo + 1, int(np.searchsorted(ends, ends[lo] - pieces[lo] + self._CHUNK, "right")))
-      out[lo:hi] = self._blocked(vid[lo:hi], target[lo:hi], pieces[lo:hi], tol_abs)
+      part = slice(lo, hi)
+      out[part] = self._blocked(vid[part], target[part], t0[part], t1[part], pieces[part],
+                                tol_abs)
       lo = hi
     return out
 
-  def _blocked(self, vid, target, pieces, tol_abs):
+  def _blocked(self, vid, target, t0, t1, pieces, tol_abs):
     origin = self.v[vid]
     dvec = target - origin
     length = np.linalg.norm(dvec, axis=1)
     live = length > 2 * tol_abs  # a vertex (almost) on the bone sees it
     rel = np.divide(tol_abs, length, out=np.ones_like(length), where=live)
-    # Piece boxes.
+    if pieces.sum() == 0:
+      return np.zeros(len(vid), bool)
+    # Cells under each piece's (padded) bounding box; pieces split [t0, t1] evenly.
     seg = np.repeat(np.arange(len(vid)), pieces)
     k = np.arange(len(seg)) - np.repeat(np.cumsum(pieces) - pieces, pieces)
-    a = origin[seg] + dvec[seg] * (k / pieces[seg])[:, None]
-    b = origin[seg] + dvec[seg] * ((k + 1) / pieces[seg])[:, None]
-    ids, counts = self.tree.intersection_v(np.minimum(a, b), np.maximum(a, b))
-    ray = np.repeat(seg, np.asarray(counts, np.int64))
-    ids = np.asarray(ids, np.int64)
+    step = ((t1 - t0) / np.maximum(pieces, 1))[seg]
+    a = origin[seg] + dvec[seg] * (t0[seg] + k * step)[:, None]
+    b = origin[seg] + dvec[seg] * (t0[seg] + (k + 1) * step)[:, None]
+    c0 = np.floor((np.minimum(a, b) - self.pad - self.origin) / self.h).astype(np.int64)
+    c1 = np.floor((np.maximum(a, b) + self.pad - self.origin) / self.h).astype(np.int64)
+    cell = c0[:, None, :] + self._OFFSETS[None]                                # P × 8 × 3
+    inside = np.all((cell <= c1[:, None, :]) & (cell >= 0) & (cell < self.dims), axis=2)
+    ray = np.broadcast_to(seg[:, None], inside.shape)[inside]
+    cell = self._linear(cell[inside])
+    pos = np.minimum(np.searchsorted(self.cells, cell), len(self.cells) - 1)
+    listed = self.cells[pos] == cell
+    key = np.unique(ray[listed] * len(self.cells) + pos[listed])  # each (segment, cell) once
+    ray, pos = key // len(self.cells), key % len(self.cells)
+    count = self.counts[pos]
+    ray = np.repeat(ray, count)
+    ids = self.tris[np.repeat(self.starts[pos] - (np.cumsum(count) - count), count)
+                    + np.arange(len(ray))]
     keep = live[ray] & ~np.any(self.f[ids] == vid[ray, None], axis=1)
     ids, ray = ids[keep], ray[keep]
     if len(ids) == 0:
       return np.zeros(len(vid), bool)
+    # Möller–Trumbore with the segment origin + t · dvec, t in (rel, 1 - rel).
     d = dvec[ray]
     e1, e2 = self.e1[ids], self.e2[ids]
     pvec = _cross(d, e2)

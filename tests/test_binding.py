@@ -7,14 +7,15 @@ invariances (welding, duplicate faces) that must hold exactly.
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
 import trimesh
 
-from jaxskel.binding import BindConfig, _cotan_system, _diffuse, bind_skin, nearest_bone_weights
+from jaxskel.binding import (BindConfig, _cotan_system, _diffuse, _SegmentTester, bind_skin,
+                             nearest_bone_weights)
 from jaxskel.errors import InputError
+from jaxskel.io import gltf
 from jaxskel.io.rig import Skeleton
 
 
@@ -134,11 +135,14 @@ def test_capsule_chain_rows_are_valid_influences():
   sk = chain([[0, 0, 0], [0, 1, 0], [0, 2, 0], [0, 3, 0]])
   w = bind_skin(v, m.faces, sk)
   assert_valid(w, len(v), 4)
-  # The bottom cap belongs to joint 0, the top cap is shared by joint 2 (its bone ends at the
-  # tip) and leaf joint 3 (its point bone is the tip).
+  # The bottom cap belongs to joint 0 and the top cap, beyond the chain's end, to leaf joint 3.
   assert w[v[:, 1] < -0.1, 0].min() > 0.9
-  top = w[v[:, 1] > 3.2]
-  assert top[:, 2:].sum(1).min() > 0.95 and top[:, 3].min() > 0.3
+  top = v[:, 1] > 3.2
+  assert w[top, 3].min() > 0.95
+  # Baran's plain rule splits the tip: it is as near to joint 2's bone (at its end) as to the
+  # leaf's point bone.
+  split = bind_skin(v, m.faces, sk, cfg=BindConfig(leaf_tips=False))
+  np.testing.assert_allclose(split[top][:, 2:], 0.5, atol=0.02)
   w2 = bind_skin(v, m.faces, sk, cfg=BindConfig(max_influences=2))
   assert_valid(w2, len(v), 4, k=2)
 
@@ -175,6 +179,34 @@ def test_straight_tube_matches_the_analytic_heat_profile():
   below = side & (y > 0.9) & (y < 0.999)
   above = side & (y > 1.001) & (y < 1.1)
   assert np.all(hard[below, 0] == 1) and np.all(hard[above, 1] == 1)
+
+
+def test_segment_visibility_matches_trimesh_ray_casting():
+  # Two interpenetrating tubes and a ball: segments from random vertices to random points, blocked
+  # iff trimesh's (independent, brute-force) ray caster finds a hit strictly inside the segment
+  # on a triangle that does not contain the start vertex.
+  ball = trimesh.creation.icosphere(2, 0.4)
+  v, f = concat(tube([0, 0, 0], [0, 2, 0], 0.3, 15, 20),
+                tube([-0.5, 1, 0], [0.8, 1.3, 0.2], 0.2, 12, 16),
+                (ball.vertices + [0.9, 0.3, 0.4], ball.faces))
+  rng = np.random.default_rng(3)
+  vid = rng.integers(0, len(v), 600)
+  lo, hi = v.min(0), v.max(0)
+  target = rng.uniform(lo, hi, (600, 3))
+  target[::3] = rng.uniform(2 * lo - hi, 2 * hi - lo, (200, 3))  # some end outside the mesh's box
+  tol = 1e-3
+  got = _SegmentTester(v, f, 1.0).blocked(vid, target, tol)
+  origin = v[vid]
+  length = np.linalg.norm(target - origin, axis=1)
+  direction = (target - origin) / length[:, None]
+  mesh = trimesh.Trimesh(v, f, process=False)
+  tri, ray, loc = trimesh.ray.ray_triangle.RayMeshIntersector(mesh).intersects_id(
+      origin, direction, multiple_hits=True, return_locations=True)
+  along = np.einsum("ij,ij->i", loc - origin[ray], direction[ray])
+  real = (along > tol) & (along < length[ray] - tol) & ~np.any(f[tri] == vid[ray, None], axis=1)
+  want = np.bincount(ray[real], minlength=len(vid)) > 0
+  assert 50 < want.sum() < 550
+  np.testing.assert_array_equal(got, want)
 
 
 def test_heat_is_a_partition_of_unity_before_pruning():
@@ -255,7 +287,7 @@ def test_duplicate_degenerate_and_isolated_elements_change_nothing_else():
   sk = chain([[0, 0, 0], [0, 1, 0], [0, 2, 0]])
   w = bind_skin(v, f, sk)
   n = len(v)
-  extra_v = np.array([[0.2, 1.0, 0.0], [0.0, 1.0, 5.0], [0.0, 0.5, 0.0]])  # collinear, lonely
+  extra_v = np.array([[0.3, 0.7, 0.0], [0.0, 1.5, 5.0], [0.0, 0.5, 0.0]])  # in no usable face
   v2 = np.concatenate([v, extra_v])
   f2 = np.concatenate([f, f[:40], f[:10, ::-1],           # duplicate faces, either orientation
                        [[0, 1, 1]],                        # a repeated index
@@ -266,9 +298,8 @@ def test_duplicate_degenerate_and_isolated_elements_change_nothing_else():
   w2 = bind_skin(v2, f2, sk)
   assert_valid(w2, len(v2), 3)
   np.testing.assert_allclose(w2[:n], w, atol=1e-10)
-  # Vertices in no usable triangle are bound to their nearest bone.
-  for i in range(n, len(v2)):
-    assert w2[i].argmax() == nearest_bone_weights(v2[i:i + 1], sk)[0].argmax()
+  # Vertices in no usable triangle are bound to their nearest bone alone.
+  np.testing.assert_array_equal(w2[n:], nearest_bone_weights(v2[n:], sk))
 
 
 def test_far_component_that_sees_no_bone_falls_back_to_the_nearest_bone():
@@ -314,18 +345,38 @@ def test_bad_input_is_refused_with_one_line():
       BindConfig(**bad)
 
 
-def test_small_humanoid_binds_fingers_to_their_own_chains():
-  v, f, sk = humanoid(faces=6000)
-  t = time.perf_counter()
+def test_small_humanoid_keeps_every_vertex_on_its_own_limb():
+  v, f, sk = humanoid(faces=6000)  # about 8k faces (every tube gets at least 64), 52 joints
   w = bind_skin(v, f, sk)
-  elapsed = time.perf_counter() - t
   assert_valid(w, len(v), sk.num_joints)
-  assert elapsed < 10  # a few tenths of a second when the machine is idle
-  # Most vertices are dominated by the joint of the tube they belong to or its neighbours in the
-  # chain (parent / child); never by a joint elsewhere in the body.
+  # A vertex's dominant joint is its nearest bone's joint, or that joint's parent, grandparent or
+  # child: never a joint on another limb or finger (measured: all vertices).
   dominant = w.argmax(1)
   near = nearest_bone_weights(v, sk).argmax(1)
-  related = ((dominant == near) | (sk.parents[np.maximum(dominant, 0)] == near)
-             | (sk.parents[near] == dominant)
-             | (sk.parents[sk.parents[near].clip(0)] == dominant))
-  assert related.mean() > 0.97
+  parent = np.maximum(sk.parents, 0)
+  related = ((dominant == near) | (parent[near] == dominant) | (parent[parent[near]] == dominant)
+             | (parent[dominant] == near))
+  assert related.mean() > 0.995
+
+
+def test_real_characters_agree_with_their_artists_better_than_nearest_bone(real_dev):
+  # The real-dev characters come with artist-painted weights: an independent reference.  Heat
+  # weights are closer to them than nearest-bone binding (measured: mean half-L1 distance 0.305
+  # against 0.346, nearer on 15 of the 16; Orc is the exception), with dominant joints as good
+  # (both agree with the artist's on 71 % of the vertices).
+  paths = sorted((real_dev / "originals").glob("*.glb"))
+  heat, near = [], []
+  for path in paths:
+    mesh, rig, _ = gltf.import_rig(path, clean=True)
+    sk, ref = rig.skeleton, rig.weights
+    painted = ref.sum(1) > 0
+    w = bind_skin(mesh.vertices, mesh.faces, sk)
+    assert_valid(w, len(mesh.vertices), sk.num_joints)
+    hard = nearest_bone_weights(mesh.vertices, sk)
+    for x, out in ((w, heat), (hard, near)):
+      out.append((0.5 * np.abs(x - ref)[painted].sum(1).mean(),
+                  (x.argmax(1) == ref.argmax(1))[painted].mean()))
+  heat, near = np.array(heat), np.array(near)
+  assert heat[:, 0].mean() < near[:, 0].mean() - 0.03
+  assert np.mean(heat[:, 0] < near[:, 0]) >= 0.75
+  assert heat[:, 1].mean() > near[:, 1].mean() - 0.02

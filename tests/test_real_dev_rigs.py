@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from tests.conftest import real_dev_params
+from tests.conftest import REAL_DEV_NAMES, real_dev_params
 from jaxskel import cli
 from jaxskel.io import gltf, meshes, rig
 
@@ -64,3 +64,28 @@ def test_cli_convert_reproduces_conversion(real_dev, name, tmp_path):
   order = [got.skeleton.index(n) for n in ref.skeleton.names]
   np.testing.assert_allclose(got.weights[:, order], ref.weights[partner], atol=2e-3)
   assert sorted(p.name for p in tmp_path.iterdir()) == sorted([out_obj.name, out_rig.name])
+
+
+def test_cli_bind_real_dev_writes_valid_glbs(real_dev, tmp_path):
+  """`jaxskel bind` of every real-dev mesh with its own rig: a GLB that the Khronos validator
+  accepts and that re-imports to the same joints and tree (one node process for all 16)."""
+  from tests.gltf_validator import assert_valid, require_node, validate_many
+
+  require_node()
+  outputs = []
+  for name in REAL_DEV_NAMES:
+    base = real_dev / "converted" / f"quaternius_{name}"
+    out = tmp_path / f"{name}.glb"
+    assert cli.main(["bind", str(base.with_suffix(".obj")),
+                     str(base.with_name(base.name + "_rig.txt")), "-o", str(out)]) == 0
+    outputs.append(out)
+  for name, out, report in zip(REAL_DEV_NAMES, outputs, validate_many(outputs)):
+    assert_valid(report)
+    _, ref = _reference(real_dev, name)
+    back_mesh, back, _ = gltf.import_rig(out, clean=False)
+    obj = meshes.load_mesh(real_dev / "converted" / f"quaternius_{name}.obj")
+    diag = float(np.linalg.norm(obj.vertices.max(0) - obj.vertices.min(0)))
+    _assert_same_rig(back, rig.Rig(ref.skeleton), diag)
+    np.testing.assert_allclose(back_mesh.vertices, obj.vertices, atol=1e-6 * diag)
+    w = back.weights
+    assert np.all((w > 0).sum(1) <= 4) and np.allclose(w.sum(1), 1, atol=1e-6)

@@ -612,6 +612,7 @@ class _Builder:
     self.variant = ""
     self.forward: tuple[str, str] | None = None
     self.rigid_only = False
+    self.box_n = 4                   # subdivisions of a rigid box's side (set from the budget)
     self._side = 0
     self._rfac = 1.0
 
@@ -814,6 +815,91 @@ def _head_params(b: _Builder, head_h: float, human: bool) -> dict:
   return P
 
 
+def _flat_chain(b: _Builder, name: str, parent: int, pts, widths, thick, *, rigged: bool,
+                owner: int, normal=(0.0, 0.0, 1.0)) -> list[int]:
+  """A flattened appendage (ear, fin, crest): ellipsoids along `pts`, thin along `normal`,
+  with a thin bone chain inside when rigged."""
+  pts = [np.asarray(p, np.float64) for p in pts]
+  js = b.chain(name, parent, pts, [0.6 * x for x in thick]) if rigged else []
+  for i in range(len(pts) - 1):
+    lat = np.cross(pts[i + 1] - pts[i], normal)
+    o = js[i] if rigged else owner
+    b.ell_seg(o, pts[i], pts[i + 1], 0.5 * (widths[i] + widths[i + 1]),
+              0.5 * (thick[i] + thick[i + 1]), lateral=lat, extend=1.25)
+  return js
+
+
+def _bent_points(start, d, length: float, n: int, axis, bend_deg: float) -> list[np.ndarray]:
+  """n + 1 points from `start` along `d`, turning by bend_deg about `axis` in total."""
+  R = _rot(axis, math.radians(bend_deg) / max(n, 1))
+  pts, p, d = [np.asarray(start, np.float64)], np.asarray(start, np.float64), _unit(d)
+  for _ in range(n):
+    p = p + d * length / n
+    pts.append(p)
+    d = R @ d
+  return pts
+
+
+def _ear_pair(b: _Builder, head: int, origin, base, d, *, length: float, width: float, n: int,
+              droop: float, state: str, normal=(0.0, 0.0, 1.0)) -> None:
+  """Ears at origin + base (base and d given for the left ear), bending `droop` degrees out."""
+  if state == "absent":
+    return
+  origin, base, d = (np.asarray(x, np.float64) for x in (origin, base, d))
+
+  def ear(sx: float, tag: str) -> None:
+    flip = np.array([sx, 1.0, 1.0])
+    pts = _bent_points(origin + base * flip, d * flip, length, n, (0.0, 0.0, 1.0), -sx * droop)
+    widths = [width * (1.0 - 0.55 * i / n) for i in range(n + 1)]
+    thick = [max(0.28 * w, 0.004) for w in widths]
+    _flat_chain(b, "ear" + tag, head, pts, widths, thick, rigged=state == "rigged", owner=head,
+                normal=normal)
+
+  b.pair(ear)
+
+
+def _horn_pair(b: _Builder, head: int, origin, base, d, *, length: float, radius: float,
+               curl: float, state: str) -> None:
+  """Curved horns: separate closed tubes; when rigged, two joints blended along the horn."""
+  if state == "absent":
+    return
+  origin, base, d = np.asarray(origin, np.float64), np.asarray(base, np.float64), _unit(d)
+
+  def horn(sx: float, tag: str) -> None:
+    flip = np.array([sx, 1.0, 1.0])
+    dd = d * flip
+    pts = _bent_points(origin + base * flip - dd * radius, dd, length, 9, (1.0, 0.0, 0.0), -curl)
+    radii = np.linspace(radius, radius * 0.12, len(pts))
+    v, f, arc = _tube(np.asarray(pts), radii, sections=12)
+    if state == "rigged":
+      h1 = b.joint("horn1" + tag, head, pts[1])
+      h2 = b.joint("horn2" + tag, h1, pts[5])
+      b.end("horn_end" + tag, h2, pts[8])
+      w2 = np.clip((arc - 0.35) / 0.2, 0.0, 1.0)
+      owner = {h1: 1.0 - w2, h2: w2}
+      b._touch(h1, radius)
+      b._touch(h2, radius * 0.6)
+    else:
+      owner = head
+    b.rigid_mesh(owner, v, f)
+
+  b.pair(horn)
+
+
+def _eye_pair(b: _Builder, head: int, origin, centre, radius: float, state: str) -> None:
+  """Eyeballs: separate spheres (as in most game characters), rigged or weighted to the head."""
+  if state == "absent":
+    return
+  origin, centre = np.asarray(origin, np.float64), np.asarray(centre, np.float64)
+
+  def eye(sx: float, tag: str) -> None:
+    c = origin + centre * np.array([sx, 1.0, 1.0])
+    owner = b.joint("eye" + tag, head, c) if state == "rigged" else head
+    b.sphere(owner, c, radius, n=8)
+
+  b.pair(eye)
+
+
 def _head_up(b: _Builder, parent: int, base, P: dict, tag: str = "") -> int:
   """An upright head (humanoids, bipeds): the skull sits above the head joint at `base`."""
   head_h, hw, hd, human = P["head_h"], P["hw"], P["hd"], P["human"]
@@ -829,72 +915,16 @@ def _head_up(b: _Builder, parent: int, base, P: dict, tag: str = "") -> int:
   if P["nose"]:
     nx, ny, nz = P["nose_size"]
     b.ell(head, c + (0.0, -head_h * 0.04, hd * 0.92), (hw * nx, head_h * ny, hd * nz))
-
-  if P["ears"] != "absent":
-    rigged = P["ears"] == "rigged"
-    length, n = P["ear_len"], P["ear_segments"]
-    width = length * P["ear_width"]
-
-    def ear(sx: float, etag: str) -> None:
-      base_e = c + (sx * hw * 0.75, head_h * (0.08 if human else 0.28), -hd * 0.15)
-      a = math.radians(P["ear_alpha"])
-      d = _unit((sx * math.sin(a), math.cos(a), -0.15))
-      droop = _rot((0.0, 0.0, 1.0), -sx * math.radians(P["ear_droop"]) / n)
-      pts, p = [base_e], base_e
-      for _ in range(n):
-        p = p + d * length / n
-        pts.append(p)
-        d = droop @ d
-      widths = [width * (1.0 - 0.55 * i / n) for i in range(n + 1)]
-      thick = [max(0.28 * w, 0.004) for w in widths]
-      owners = (b.chain("ear" + etag, head, pts, [0.7 * x for x in thick]) if rigged else [])
-      for i in range(n):
-        o = owners[i] if rigged else head
-        lat = np.cross(pts[i + 1] - pts[i], (0.0, 0.0, 1.0))
-        b.ell_seg(o, pts[i], pts[i + 1], 0.5 * (widths[i] + widths[i + 1]),
-                  0.5 * (thick[i] + thick[i + 1]), lateral=lat, extend=1.25)
-
-    b.pair(ear)
-
-  if P["horns"] != "absent":
-    rigged = P["horns"] == "rigged"
-
-    def horn(sx: float, htag: str) -> None:
-      base_h = c + (sx * hw * 0.45, head_h * 0.36, -hd * 0.05)
-      d = _unit((sx * P["horn_out"], 1.0, 0.1))
-      curl = _rot((1.0, 0.0, 0.0), -math.radians(P["horn_curl"]) / 9)
-      pts, p = [base_h - d * P["horn_r"]], base_h - d * P["horn_r"]
-      for _ in range(9):
-        p = p + d * P["horn_len"] / 9
-        pts.append(p)
-        d = curl @ d
-      radii = np.linspace(P["horn_r"], P["horn_r"] * 0.12, len(pts))
-      v, f, arc = _tube(np.asarray(pts), radii, sections=12)
-      if rigged:
-        h1 = b.joint("horn1" + htag, head, pts[1])
-        h2 = b.joint("horn2" + htag, h1, pts[5])
-        b.end("horn_end" + htag, h2, pts[8])
-        w2 = np.clip((arc - 0.35) / 0.2, 0.0, 1.0)
-        owner = {h1: 1.0 - w2, h2: w2}
-        b._touch(h1, P["horn_r"])
-        b._touch(h2, P["horn_r"] * 0.6)
-      else:
-        owner = head
-      b.rigid_mesh(owner, v, f)
-
-    b.pair(horn)
-
-  if P["eyes"] != "absent":
-    er = P["eye_r"]
-
-    def eye(sx: float, etag: str) -> None:
-      x, y = sx * hw * 0.42, head_h * 0.08
-      zs = hd * math.sqrt(max(0.05, 1 - (x / hw) ** 2 - (y / (head_h / 2)) ** 2))
-      centre = c + (x, y, zs - er * 0.45)
-      owner = b.joint("eye" + etag, head, centre) if P["eyes"] == "rigged" else head
-      b.sphere(owner, centre, er, n=8)
-
-    b.pair(eye)
+  a = math.radians(P["ear_alpha"])
+  _ear_pair(b, head, c, (hw * 0.75, head_h * (0.08 if human else 0.28), -hd * 0.15),
+            (math.sin(a), math.cos(a), -0.15), length=P["ear_len"],
+            width=P["ear_len"] * P["ear_width"], n=P["ear_segments"], droop=P["ear_droop"],
+            state=P["ears"])
+  _horn_pair(b, head, c, (hw * 0.45, head_h * 0.36, -hd * 0.05), (P["horn_out"], 1.0, 0.1),
+             length=P["horn_len"], radius=P["horn_r"], curl=P["horn_curl"], state=P["horns"])
+  x, y = hw * 0.42, head_h * 0.08
+  zs = hd * math.sqrt(max(0.05, 1 - (x / hw) ** 2 - (y / (head_h / 2)) ** 2))
+  _eye_pair(b, head, c, (x, y, zs - P["eye_r"] * 0.45), P["eye_r"], P["eyes"])
   return head
 
 
@@ -1105,3 +1135,1288 @@ def _bat_wing(b: _Builder, parent: int, root, P: dict) -> None:
               offset=(mid - (b.L(w3) + tip) / 2) * 0.6)
   b.ell_seg(w2, b.L(w2), b.L(w3), P["chord"] * 0.45, max(r * 0.45, 0.006), lateral=down,
             extend=1.05, offset=down * P["chord"] * 0.4)
+
+
+# ============================================================================= categories
+
+
+def _upper(b: _Builder, base: int, P: dict, spine_name: str = "spine") -> int:
+  """Torso from joint `base` up to the chest, then arms, neck(s), head(s) and wings."""
+  t, human = P["t"], P["human"]
+  b0 = b.L(base)
+  head_base = P["top"] - P["head_h"]
+  neck_base = head_base - P["neck_len"]
+  torso = neck_base - b0[1]
+  chest_y = b0[1] + torso * b.u(0.6, 0.72)
+  cw, cd, ww, hw = P["cw"], P["cd"], P["ww"], P["hw"]
+  n_sp = b.randint(1, 3)
+  seq = [base]
+  for i, y in enumerate(np.linspace(b0[1], chest_y, n_sp + 2)[1:-1]):
+    seq.append(b.joint(f"{spine_name}{i + 1}", seq[-1], (0.0, y, b0[2] + 0.004 * (i + 1))))
+  chest = b.joint("chest", seq[-1], (0.0, chest_y, b0[2] + 0.008))
+  seq.append(chest)
+  # torso: one ellipsoid a segment, hips → waist → chest widths
+  for k in range(len(seq) - 1):
+    f = (k + 0.5) / (len(seq) - 1)
+    w = np.interp(f, [0.0, 0.45, 1.0], [hw, ww, cw * 0.95])
+    d = np.interp(f, [0.0, 0.45, 1.0], [cd, cd * 0.9, cd])
+    b.ell_seg(seq[k], b.L(seq[k]), b.L(seq[k + 1]), w, d, extend=1.3)
+    b._touch(seq[k], max(w, d))
+  if P["belly"] > 0.15:
+    owner = seq[1] if len(seq) > 2 else base
+    y = b0[1] + (chest_y - b0[1]) * 0.4
+    b.ell(owner, (0.0, y, b0[2] + cd * 0.25 * P["belly"]),
+          (ww * (0.95 + 0.2 * P["belly"]), (chest_y - b0[1]) * 0.45, cd * (1 + 0.45 * P["belly"])))
+  b.ell(chest, (0.0, (chest_y + neck_base) / 2, b0[2]),
+        (cw, (neck_base - chest_y) * 0.62 + 0.02, cd * 1.1))
+  b._touch(chest, cw)
+  # arms
+  sh_y = neck_base - 0.012 - cd * 0.25
+  for k, AP in enumerate(P["arms"]):
+    prefix = "" if k == 0 else f"arm{k + 1}_"
+    y = sh_y - k * P["arm_drop"]
+    parent = chest if y > chest_y - 0.03 or len(seq) < 3 else seq[-2]
+    shoulder = (cw * 0.95, y, b0[2])
+    b.pair(lambda sx, tag, AP=AP, prefix=prefix, parent=parent, shoulder=shoulder:
+           _arm(b, parent, shoulder, AP, prefix))
+  # wings
+  if P["wings"] is not None:
+    WP = P["wings"]
+    root = (cw * 0.35, chest_y + 0.03, b0[2] - cd * 0.8)
+    b.pair(lambda sx, tag: _bat_wing(b, chest, root, WP))
+  # neck(s) and head(s)
+  nr = (0.032 if human else 0.045) * t
+  HP = P["headp"]
+  heads = P["heads"]
+
+  def neck_head(x0: float, lean: float, tag: str = "") -> None:
+    d = _unit((math.sin(math.radians(lean)), math.cos(math.radians(lean)), 0.02))
+    start = np.array([x0, neck_base - 0.01, b0[2]])
+    length = head_base - neck_base + 0.01 + (0.04 if x0 else 0.0)
+    n = P["neck_n"]
+    js = []
+    prev = chest
+    for i in range(n):
+      prev = b.joint("neck" + (str(i + 1) if n > 1 or True else "") + tag, prev,
+                     start + d * length * i / n)
+      js.append(prev)
+    b.bone(chest, js[0], nr * 1.15, nr * 1.05)
+    head = _head_up(b, js[-1], start + d * length, HP, tag)
+    for i in range(n):
+      nxt = js[i + 1] if i + 1 < n else head
+      b.bone(js[i], nxt, nr, nr * 0.95)
+
+  if heads % 2 == 1:
+    neck_head(0.0, 0.0)
+  if heads >= 2:
+    b.pair(lambda sx, tag: neck_head(cw * 0.55, P["head_lean"], "_side"))
+  return chest
+
+
+def _upright(b: _Builder, style: str, *, arm_pairs: int = 1, heads: int = 1, wings: bool = False,
+             lower: str = "legs") -> None:
+  """Humanoids ("human") and bipedal creatures ("creature"), and the fantasy variants."""
+  human = style == "human"
+  t = b.u(0.85, 1.25) if human else b.u(1.0, 1.7)
+  head_h = (b.u(0.12, 0.145) if human else b.u(0.17, 0.28)) * (0.8 if heads > 1 else 1.0)
+  cw = b.u(0.085, 0.115) * t
+  P = dict(t=t, human=human, top=1.0, head_h=head_h,
+           neck_len=b.u(0.025, 0.045) if human else b.u(0.005, 0.03),
+           cw=cw, cd=b.u(0.055, 0.07) * t, ww=cw * b.u(0.7, 0.9), hw=cw * b.u(0.75, 1.0),
+           belly=b.u(0.0, 0.3) if human else b.u(0.2, 1.0), heads=heads,
+           head_lean=b.u(15, 35), neck_n=b.randint(1, 2), arm_drop=b.u(0.06, 0.09))
+  arm_scale = 1.0 if human else b.u(0.8, 1.2)
+  P["arms"] = [_arm_params(b, t, human, arm_scale * (1 - 0.1 * k)) for k in range(arm_pairs)]
+  P["wings"] = _wing_params(b, b.u(0.45, 0.8), "bat") if wings else None
+  P["headp"] = _head_params(b, head_h, human)
+  if lower == "legs":
+    leg = b.u(0.44, 0.5) if human else b.u(0.2, 0.38)
+    hips = b.joint("hips", None, (0.0, leg + 0.03, 0.0))
+    LP = _leg_params(b, t, human, leg, P["hw"] * 0.58)
+    b.ell(hips, (0.0, leg + 0.02, 0.0), (P["hw"] * 1.05, 0.06 * t, P["cd"] * 1.05))
+    b.pair(lambda sx, tag: _leg(b, hips, LP))
+    b.forward = ("ankle.L", "toe.L")
+    if b.chance(0.08 if human else 0.5):
+      TP = _tail_params(b, n=(2, 8), length=(0.25, 0.7), r0=0.045 * t)
+      _tail(b, hips, (0.0, leg - 0.01, -P["cd"] * 0.8), TP)
+    _upper(b, hips, P)
+  elif lower == "snake":  # naga: a snake's body instead of legs
+    hy = b.u(0.25, 0.35)
+    hips = b.joint("hips", None, (0.0, hy, 0.0))
+    r0 = P["hw"] * 1.05
+    b.ell(hips, (0.0, hy, 0.0), (r0, 0.07 * t, P["cd"] * 1.05))
+    n = b.randint(6, 14)
+    length = b.u(0.9, 1.4)
+    s = np.linspace(0.0, 1.0, n + 1)
+    ground = np.clip(s / 0.25, 0.0, 1.0)
+    pts = [(0.0, hy * (1 - g) + r0 * 0.8 * g * (1 - 0.7 * si), -length * si * (1 - 0.2 * (1 - g)))
+           for si, g in zip(s, ground)]
+    radii = list(r0 * (1.0 - 0.75 * s ** 1.3))
+    js = b.chain("tail", hips, pts[1:], radii[1:])
+    b.bone(hips, js[0], r0, r0)
+    b.forward = ("tail2", "hips")
+    _upper(b, hips, P)
+  elif lower == "horse":  # centaur: a quadruped body, the human torso rising from its withers
+    Q = _quad_params(b, "upright", scale=0.75)
+    hips, withers = _quad_body(b, Q, names=("hips", "back", "withers"))
+    P["cw"] = min(P["cw"], Q["rc"] * 0.95)
+    b.forward = ("hips", "withers")
+    _upper(b, withers, P, spine_name="waist")
+  else:
+    raise AssertionError(lower)
+
+
+def _quad_params(b: _Builder, variant: str, scale: float = 1.0) -> dict:
+  t = {"upright": b.u(0.8, 1.2), "heavy": b.u(1.4, 1.9), "sprawl": b.u(0.8, 1.1)}[variant]
+  lh = {"upright": b.u(0.3, 0.55), "heavy": b.u(0.25, 0.4), "sprawl": b.u(0.05, 0.1)}[variant]
+  rc = 0.085 * t * scale
+  Q = dict(variant=variant, t=t, L=b.u(0.35, 0.55) * scale, lh=lh * scale, rc=rc,
+           rh=rc * b.u(0.8, 1.0), arch=b.u(-0.02, 0.05) * scale, n_sp=b.randint(1, 3),
+           scapula=b.chance(0.5), toe=b.chance(0.6), belly=b.u(0.0, 0.4),
+           leg_r=b.u(0.3, 0.4) * (1.3 if variant == "heavy" else 1.0),
+           splay=b.u(0.0, 0.03) * scale, toes=b.fine_state("toes", 0.6 if variant == "sprawl"
+                                                             else 0.0))
+  Q["body_y"] = Q["lh"] + rc * (0.6 if variant != "sprawl" else 1.1)
+  return Q
+
+
+def _quad_body(b: _Builder, Q: dict, names=("hips", "spine", "chest")) -> tuple[int, int]:
+  """Horizontal body from the hips (root, at -z) to the chest (+z), with four legs."""
+  L, rc, rh, y = Q["L"], Q["rc"], Q["rh"], Q["body_y"]
+  hips = b.joint(names[0], None, (0.0, y, -L / 2))
+  seq = [hips]
+  for i in range(Q["n_sp"]):
+    f = (i + 1) / (Q["n_sp"] + 1)
+    seq.append(b.joint(f"{names[1]}{i + 1}", seq[-1],
+                       (0.0, y + Q["arch"] * math.sin(math.pi * f), -L / 2 + L * f)))
+  chest = b.joint(names[2], seq[-1], (0.0, y + Q["arch"] * 0.3, L / 2))
+  seq.append(chest)
+  for k in range(len(seq) - 1):
+    f = (k + 0.5) / (len(seq) - 1)
+    r = rh + (rc - rh) * f
+    b.ell_seg(seq[k], b.L(seq[k]), b.L(seq[k + 1]), r * 0.95, r * (1.02 + 0.15 * Q["belly"]),
+              extend=1.35, offset=(0.0, -r * 0.1 * Q["belly"], 0.0))
+    b._touch(seq[k], r)
+  b.ell(hips, b.L(hips) + (0.0, 0.0, -rh * 0.2), (rh * 0.95, rh, rh * 1.25))
+  b.ell(chest, b.L(chest) + (0.0, -rc * 0.1, 0.0), (rc * 0.92, rc * 1.1, rc * 1.2))
+  b._touch(chest, rc)
+  b._touch(hips, rh)
+  b.pair(lambda sx, tag: _quad_leg(b, chest, "front", Q))
+  b.pair(lambda sx, tag: _quad_leg(b, hips, "back", Q))
+  return hips, chest
+
+
+def _quad_leg(b: _Builder, parent: int, kind: str, Q: dict) -> None:
+  front = kind == "front"
+  rc = Q["rc"] if front else Q["rh"]
+  top = b.L(parent)
+  lh, r0 = Q["lh"], Q["leg_r"] * rc
+  z = top[2] + (-0.1 * rc if front else 0.15 * rc)
+  x = rc * 0.55 + Q["splay"]
+  name = lambda s: f"{kind}_{s}"  # noqa: E731
+  par = parent
+  if Q["scapula"] and front:
+    par = b.joint(name("shoulder"), parent, (x * 0.6, top[1] + rc * 0.25, z + 0.02))
+  if Q["variant"] == "sprawl":
+    up = b.joint(name("upperleg"), par, (rc * 0.7, top[1] - rc * 0.1, z))
+    lo = b.joint(name("lowerleg"), up, (rc * 0.7 + 0.11, top[1] - rc * 0.05,
+                                         z + (0.03 if front else -0.02)))
+    ft = b.joint(name("foot"), lo, (rc * 0.7 + 0.14, max(r0 * 0.6, 0.02),
+                                     z + (0.06 if front else -0.01)))
+    r_up, r_lo, r_ft = r0 * 1.1, r0 * 0.8, r0 * 0.6
+  else:
+    up = b.joint(name("upperleg"), par, (x, top[1] - rc * 0.35, z))
+    knee_z = z + (0.02 if front else 0.06)
+    lo = b.joint(name("lowerleg"), up, (x, lh * 0.55, knee_z))
+    ft = b.joint(name("foot"), lo, (x, lh * (0.12 if front else 0.28),
+                                     knee_z + (0.01 if front else -0.09)))
+    r_up, r_lo, r_ft = r0, r0 * 0.62, r0 * 0.48
+  if par != parent:
+    b.bone(par, up, r_up * 0.9, r_up)
+  b.bone(up, lo, r_up, r_lo)
+  b.bone(lo, ft, r_lo, r_ft)
+  # thigh / haunch mass
+  b.ell_seg(up, b.L(up) + (0.0, 0.02, 0.0), b.L(up) + (b.L(lo) - b.L(up)) * 0.6,
+            r_up * (1.25 if not front else 1.1), r_up * (1.45 if not front else 1.15),
+            lateral=(1.0, 0.0, 0.0), extend=1.2)
+  foot_y = max(r_ft * 0.8, 0.015)
+  paw = np.array([b.L(ft)[0], foot_y, b.L(ft)[2] + r_ft * 1.2])
+  if Q["toes"] in ("rigged", "geometry") and Q["variant"] == "sprawl":
+    for k, yaw in enumerate((35, 65, 95)):
+      d = _dir(yaw, -5)
+      pts = [b.L(ft), b.L(ft) * (1, 0, 1) + (0, foot_y, 0) + d * 0.04,
+             b.L(ft) * (1, 0, 1) + (0, foot_y * 0.8, 0) + d * 0.075]
+      rr = [r_ft * 0.55, r_ft * 0.45, r_ft * 0.35]
+      if Q["toes"] == "rigged":
+        b.chain(name(f"toe{k + 1}"), ft, pts, rr)
+      else:
+        b.chain("x", None, pts, rr, rigged=False, owner=ft)
+    return
+  if Q["toe"]:
+    toe = b.joint(name("toe"), ft, paw)
+    b.bone(ft, toe, r_ft, r_ft * 0.9)
+    te = b.end(name("toe_end"), toe, paw + (0.0, 0.0, r_ft * 0.9))
+    b.ell(toe, paw + (0.0, 0.0, r_ft * 0.2), (r_ft * 1.15, foot_y, r_ft * 1.6))
+    del te
+  else:
+    b.cone(ft, b.L(ft), paw, r_ft, r_ft * 0.9)
+    b.ell(ft, paw + (0.0, 0.0, r_ft * 0.2), (r_ft * 1.15, foot_y, r_ft * 1.6))
+    b.end(name("foot_end"), ft, paw + (0.0, 0.0, r_ft * 0.6))
+
+
+def _animal_head(b: _Builder, parent: int, pos, d, P: dict) -> int:
+  """A head extending forward along `d` from the head joint (quadrupeds, snakes...)."""
+  pos = np.asarray(pos, np.float64)
+  d = _unit(d)
+  F = _frame(d, (1.0, 0.0, 0.0))
+  up = F[:, 1]
+  hl, hw, hh = P["hl"], P["hw"], P["hh"]
+  head = b.joint("head", parent, pos)
+  b.ell(head, pos + d * hl * 0.3 + up * hh * 0.15, (hw, hh, hl * 0.42), F)
+  b._touch(head, hh)
+  b.cone(head, pos + d * hl * 0.4, pos + d * hl * 0.92 - up * hh * 0.1, hh * 0.72 * P["snout"],
+         hh * 0.48 * P["snout"])
+  b.end("head_end", head, pos + d * hl * 0.78)
+  if P["jaw"]:
+    jaw = b.joint("jaw", head, pos + d * hl * 0.15 - up * hh * 0.3)
+    b.ell_seg(jaw, b.L(jaw) + d * hl * 0.1, pos + d * hl * 0.88 - up * hh * 0.5,
+              hw * 0.55, hh * 0.32 * P["snout"], lateral=F[:, 0], extend=1.1)
+    b.end("jaw_end", jaw, pos + d * hl * 0.75 - up * hh * 0.45)
+  top = pos + d * hl * 0.12 + up * hh * 0.75
+  ea = math.radians(P["ear_alpha"])
+  _ear_pair(b, head, top, (hw * 0.55, 0.0, 0.0), (math.sin(ea), math.cos(ea), -0.3),
+            length=P["ear_len"], width=P["ear_len"] * P["ear_width"], n=P["ear_segments"],
+            droop=P["ear_droop"], state=P["ears"], normal=d)
+  _horn_pair(b, head, top, (hw * 0.35, 0.0, hl * 0.1), (0.6, 1.0, -0.2), length=P["horn_len"],
+             radius=P["horn_r"], curl=P["horn_curl"], state=P["horns"])
+  eye_c = d * hl * 0.42 + up * hh * 0.4 + F[:, 0] * hw * 0.72
+  _eye_pair(b, head, pos, eye_c, P["eye_r"], P["eyes"])
+  return head
+
+
+def _animal_head_params(b: _Builder, scale: float) -> dict:
+  hl = b.u(0.14, 0.24) * scale
+  return dict(hl=hl, hw=hl * b.u(0.3, 0.42), hh=hl * b.u(0.28, 0.38), snout=b.u(0.8, 1.1),
+              jaw=b.chance(0.4), ears=b.fine_state("ears", 0.75),
+              ear_len=hl * b.u(0.25, 0.7), ear_width=b.u(0.3, 0.5), ear_alpha=b.u(10, 60),
+              ear_droop=b.pick((0.0, 0.0, b.u(40, 110))), ear_segments=b.randint(1, 3),
+              horns=b.fine_state("horns", 0.3, 0.35), horn_len=hl * b.u(0.4, 1.2),
+              horn_r=hl * b.u(0.07, 0.12), horn_curl=b.u(-30, 90),
+              eyes=b.fine_state("eyes", 0.5, 0.25), eye_r=hl * b.u(0.08, 0.13))
+
+
+def _build_humanoid(b: _Builder) -> None:
+  b.variant = "human"
+  _upright(b, "human")
+
+
+def _build_biped(b: _Builder) -> None:
+  b.variant = "creature"
+  _upright(b, "creature")
+
+
+def _build_quadruped(b: _Builder) -> None:
+  variant = b.pick(("upright", "upright", "heavy", "sprawl"))
+  b.variant = variant
+  Q = _quad_params(b, variant)
+  H = _animal_head_params(b, 1.0 if variant != "heavy" else 1.2)
+  hips, chest = _quad_body(b, Q)
+  rc = Q["rc"]
+  n = b.randint(1, 4)
+  alpha = b.u(15, 60) if variant != "sprawl" else b.u(0, 20)
+  length = b.u(0.1, 0.3) * (2.0 if b.chance(0.08) else 1.0)
+  d = (0.0, math.sin(math.radians(alpha)), math.cos(math.radians(alpha)))
+  base = b.L(chest) + (0.0, rc * 0.45, rc * 0.55)
+  pts = _bent_points(base, d, length, n, (1.0, 0.0, 0.0), b.u(0, 30))
+  radii = list(np.linspace(rc * 0.58, rc * 0.42, n + 1))
+  necks = b.chain("neck", chest, pts, radii, end=False)
+  b.bone(chest, necks[0], rc * 0.7, radii[0])
+  hd = _unit((0.0, -math.sin(math.radians(b.u(0, 40))), 1.0))
+  head = _animal_head(b, necks[-1], pts[-1], hd, H)
+  b.bone(necks[-1], head, radii[-2], radii[-1])
+  if b.chance(0.85):
+    long = variant == "sprawl"
+    TP = _tail_params(b, n=(2, 9), length=(0.5, 1.0) if long else (0.15, 0.7),
+                      r0=Q["rh"] * (0.6 if long else 0.4), pitch0=(-30, 10),
+                      bend=(-3, 3) if long else (-5, 12))
+    _tail(b, hips, b.L(hips) + (0.0, Q["rh"] * 0.2, -Q["rh"] * 1.0), TP)
+  b.forward = ("hips", "head")
+
+
+def _build_bird(b: _Builder) -> None:
+  leg_h = b.u(0.12, 0.3)
+  bz = b.u(0.2, 0.28)
+  by = bz * b.u(0.6, 0.8)
+  bw = by * b.u(0.75, 0.95)
+  tilt = math.radians(b.u(10, 45))
+  a = np.array([0.0, math.sin(tilt), math.cos(tilt)])
+  upv = np.array([0.0, math.cos(tilt), -math.sin(tilt)])
+  bc = np.array([0.0, leg_h + by * 0.9, 0.0])
+  F = _frame(a, (1.0, 0.0, 0.0))
+  spread = b.chance(0.55)
+  b.variant = "spread" if spread else "folded"
+  hips = b.joint("hips", None, bc - a * bz * 0.3 - upv * by * 0.15)
+  prev = hips
+  if b.chance(0.5):
+    prev = b.joint("spine1", hips, bc + a * bz * 0.08)
+  chest = b.joint("chest", prev, bc + a * bz * 0.45 + upv * by * 0.1)
+  b.ell(hips, bc - a * bz * 0.25, (bw, by, bz * 0.8), F)
+  b.ell(chest, bc + a * bz * 0.25, (bw * 0.95, by * 0.92, bz * 0.75), F)
+  if prev != hips:
+    b.ell(prev, bc, (bw * 0.98, by * 0.98, bz * 0.5), F)
+  b._touch(hips, by)
+  b._touch(chest, by)
+  # neck and head
+  n = b.randint(1, 4)
+  nl = b.u(0.1, 0.28) * (1.8 if b.chance(0.15) else 1.0)
+  base = bc + a * bz * 0.7 + upv * by * 0.35
+  pts = _bent_points(base, (0.0, 0.85, 0.5), nl, n, (1.0, 0.0, 0.0), b.u(-40, 10))
+  rn = by * b.u(0.28, 0.38)
+  radii = list(np.linspace(rn * 1.2, rn * 0.8, n + 1))
+  necks = b.chain("neck", chest, pts, radii, end=False)
+  b.bone(chest, necks[0], rn * 1.4, radii[0])
+  hr = b.u(0.055, 0.085)
+  hpos = pts[-1]
+  head = b.joint("head", necks[-1], hpos)
+  b.bone(necks[-1], head, radii[-2], radii[-1])
+  fwd = _unit((0.0, -0.15, 1.0))
+  hc = hpos + fwd * hr * 0.4 + np.array([0.0, hr * 0.3, 0.0])
+  b.ell(head, hc, (hr * 0.85, hr * 0.9, hr * 1.05))
+  b._touch(head, hr * 0.6)
+  b.end("head_end", head, hc + (0.0, hr * 0.5, 0.0))
+  bl = b.u(0.05, 0.18)
+  beak_a = hc + fwd * hr * 0.8
+  beak_b = hc + fwd * (hr + bl) + np.array([0.0, -bl * b.u(0.0, 0.3), 0.0])
+  if b.fine_state("beak", 0.4, 1.0) == "rigged":
+    beak = b.joint("beak", head, beak_a)
+    te = b.end("beak_end", beak, beak_a + (beak_b - beak_a) * 0.8)
+    if te is None:
+      b.cone(beak, beak_a, beak_b, hr * 0.42, hr * 0.07)
+    else:
+      b.bone(beak, te, hr * 0.42, hr * 0.1)
+      b.cone(te, b.L(te), beak_b, hr * 0.1, hr * 0.07)
+  else:
+    b.cone(head, beak_a, beak_b, hr * 0.42, hr * 0.07)
+  if b.chance(0.2):
+    b.ell_seg(head, hc + (0.0, hr * 0.7, hr * 0.2), hc + (0.0, hr * 1.2, -hr * 0.6), hr * 0.5,
+              hr * 0.12, lateral=(0.0, 0.0, 1.0))
+  _eye_pair(b, head, hc, (hr * 0.72, hr * 0.2, hr * 0.45), hr * 0.22,
+            b.fine_state("eyes", 0.5, 0.25))
+  # legs and toes
+  toes = b.fine_state("toes", 0.7)
+  tl = b.u(0.05, 0.09)
+  hallux = b.chance(0.8)
+  rl = b.u(0.012, 0.02)
+
+  def leg(sx: float, tag: str) -> None:
+    x = bw * 0.42
+    hip = b.joint("hip", hips, (x, leg_h + by * 0.55, bc[2] - bz * 0.1))
+    knee = b.joint("knee", hip, (x, leg_h + by * 0.2, bc[2] + bz * 0.12))
+    ankle = b.joint("ankle", knee, (x, leg_h * 0.5, bc[2] - bz * 0.08))
+    foot = b.joint("foot", ankle, (x, max(rl, 0.015), bc[2]))
+    b.bone(hip, knee, by * 0.3, rl * 1.8)
+    b.bone(knee, ankle, rl * 1.6, rl)
+    b.bone(ankle, foot, rl, rl * 0.9)
+    fp = b.L(foot)
+    if toes == "absent":
+      b.ell(foot, fp + (0.0, 0.0, tl * 0.4), (tl * 0.35, max(rl, 0.012), tl * 0.6))
+      b.end("foot_end", foot, fp + (0.0, 0.0, tl * 0.5))
+      return
+    specs = [("toe_outer", 60.0, 1.0), ("toe_mid", 90.0, 1.1), ("toe_inner", 120.0, 0.95)]
+    if hallux:
+      specs.append(("toe_back", -90.0, 0.6))
+    for nm, yaw, k in specs:
+      d = _dir(yaw, -3)
+      pts = [fp, fp + d * tl * k * 0.5, fp + d * tl * k]
+      rr = [rl * 0.9, rl * 0.75, rl * 0.6]
+      if toes == "rigged":
+        b.chain(nm, foot, pts, rr)
+      else:
+        b.chain(nm, None, pts, rr, rigged=False, owner=foot)
+
+  b.pair(leg)
+  # wings
+  span = b.u(0.4, 0.8)
+  tip = b.fine_state("wing_tip", 0.7)
+  chords = (0.16 * span, 0.24 * span, 0.32 * span)
+  thick = max(0.012, by * 0.08)
+  rw = max(0.014, by * 0.12)
+  sh_p = b.L(chest) + np.array([bw * 0.8, by * 0.25, -bz * 0.05])
+  lift = b.u(-0.1, 0.25)
+
+  def wing(sx: float, tag: str) -> None:
+    sh = b.joint("shoulder", chest, sh_p)
+    if spread:
+      el = b.joint("elbow", sh, b.L(sh) + np.array([0.3, 0.02 + lift * 0.3, -0.06]) * span)
+      wr = b.joint("wrist", el, b.L(el) + np.array([0.33, lift * 0.2, 0.06]) * span)
+      end_p = b.L(wr) + np.array([0.37, -0.03, -0.08]) * span
+      lat = (0.0, 0.0, 1.0)
+      offs = [np.array([0.0, 0.0, -c * 0.42]) for c in chords]
+    else:
+      el = b.joint("elbow", sh, b.L(sh) + np.array([0.015, -by * 0.25, -bz * 0.5]))
+      wr = b.joint("wrist", el, b.L(el) + np.array([0.01, by * 0.15, bz * 0.2]))
+      end_p = b.L(wr) + np.array([0.0, -by * 0.1, -bz * 1.3])
+      lat = (0.0, 1.0, 0.0)
+      offs = [np.zeros(3)] * 3
+    b.bone(sh, el, rw, rw * 0.85)
+    b.bone(el, wr, rw * 0.85, rw * 0.7)
+    js = [sh, el, wr]
+    if tip == "rigged":
+      mid = b.joint("wingtip", wr, b.L(wr) + (end_p - b.L(wr)) * 0.5)
+      te = b.end("wingtip_end", mid, end_p)
+      b.bone(wr, mid, rw * 0.7, rw * 0.55)
+      if te is not None:
+        b.bone(mid, te, rw * 0.55, rw * 0.4)
+      else:
+        b.cone(mid, b.L(mid), end_p, rw * 0.55, rw * 0.4)
+    else:
+      b.cone(wr, b.L(wr), end_p, rw * 0.7, rw * 0.4)
+      b.end("wing_end", wr, end_p)
+    pts = [b.L(sh), b.L(el), b.L(wr), end_p]
+    if spread:
+      for k in range(3):
+        b.ell_seg(js[k], pts[k], pts[k + 1], chords[k] * 0.5, thick, lateral=lat, extend=1.15,
+                  offset=offs[k])
+    else:
+      b.ell_seg(wr, pts[0] + (0.0, 0.0, -bz * 0.2), end_p, by * 0.42, thick, lateral=lat,
+                extend=1.0)
+
+  b.pair(wing)
+  # tail with a fan of feathers
+  nt = b.randint(1, 3)
+  fan = b.u(0.1, 0.3)
+  start = bc - a * bz * 0.7 + upv * by * 0.1
+  d = _unit(-a - upv * b.u(0.0, 0.5))
+  pts = [start + d * 0.035 * i for i in range(nt + 1)]
+  js = b.chain("tail", hips, pts, [by * 0.3] * (nt + 1), end=False)
+  b.bone(hips, js[0], by * 0.4, by * 0.3)
+  fan_end = pts[-1] + d * fan
+  te = b.end("tail_end", js[-1], pts[-1] + d * fan * 0.6)
+  if te is not None:
+    b.bone(js[-1], te, by * 0.25, by * 0.15)
+  b.ell_seg(js[-1], pts[-1] - d * 0.02, fan_end, fan * b.u(0.3, 0.6), max(0.01, by * 0.06),
+            lateral=(1.0, 0.0, 0.0))
+  b.forward = ("hips", "head")
+
+
+def _build_fish(b: _Builder) -> None:
+  hmax = b.u(0.1, 0.25)
+  wmax = hmax * b.u(0.35, 0.65)
+  yc = hmax * 1.05
+  z_tip, z_ped = 0.45, -0.28
+  b.variant = b.pick(("forked", "rounded"))
+
+  def prof(z: float) -> float:
+    s = (z_tip - z) / (z_tip - z_ped)
+    return max(0.16, math.sin(math.pi * min(max(s, 0.0), 1.0) ** 0.62) ** 0.7)
+
+  body = b.joint("body", None, (0.0, yc, 0.08))
+  head = b.joint("head", body, (0.0, yc, 0.26))
+  tip_p = np.array([0.0, yc, 0.41])
+  he = b.end("head_end", head, tip_p)
+  n = b.randint(3, 7)
+  zs = np.linspace(0.08, z_ped, n + 1)[1:]
+  spine, prev = [], body
+  for i, z in enumerate(zs):
+    prev = b.joint(f"spine{i + 1}", prev, (0.0, yc, z))
+    spine.append(prev)
+  # body volume: ellipsoids a segment, with the profile's height and width
+  segs = [(body, b.L(body), b.L(head)), (head, b.L(head), tip_p)]
+  prev = body
+  for j in spine:
+    segs.append((prev, b.L(prev), b.L(j)))
+    prev = j
+  for owner, pa, pc in segs:
+    zm = 0.5 * (pa[2] + pc[2])
+    b.ell_seg(owner, pa, pc, wmax * prof(zm), hmax * prof(zm), extend=1.45)
+    b._touch(owner, hmax * prof(zm) * 0.6)
+  del he
+  # tail fin
+  ped = b.L(spine[-1])
+  fin_state = b.fine_state("tail_fin", 1.0, 0.5)
+  fl, fh = b.u(0.14, 0.24), b.u(0.1, 0.2) + hmax * 0.4
+  thin = 0.008
+  owner = spine[-1]
+  if fin_state == "rigged":
+    owner = b.joint("tailfin", spine[-1], ped + (0.0, 0.0, -0.05))
+    b.end("tailfin_end", owner, ped + (0.0, 0.0, -0.05 - fl * 0.6))
+    b._touch(owner, hmax * 0.2)
+  fin0 = ped + (0.0, 0.0, -0.03)
+  if b.variant == "forked":
+    for sgn in (1.0, -1.0):
+      b.ell_seg(owner, fin0, fin0 + (0.0, sgn * fh, -fl), fl * 0.2, thin,
+                lateral=(0.0, -sgn * fl, -fh), extend=1.1)
+  else:
+    b.ell(owner, fin0 + (0.0, 0.0, -fl * 0.5), (thin, fh * 0.75, fl * 0.6))
+  b.ell_seg(owner, ped + (0.0, 0.0, 0.02), fin0 + (0.0, 0.0, -0.04), hmax * 0.12, hmax * 0.22,
+            extend=1.4)
+  # dorsal, pectoral and pelvic fins
+  fins = b.fine_state("fins", 0.9)
+  if fins != "absent":
+    zd = b.u(-0.1, 0.05)
+    under = min(spine, key=lambda j: abs(b.L(j)[2] - zd))
+    top = np.array([0.0, yc + hmax * prof(zd) * 0.8, zd])
+    dh, dl = b.u(0.05, 0.12), b.u(0.1, 0.22)
+    _flat_chain(b, "dorsal", under, [top, top + (0.0, dh * 0.7, -dl * 0.5), top + (0.0, dh, -dl)],
+                [dl * 0.6, dl * 0.45, dl * 0.2], [thin] * 3, rigged=fins == "rigged",
+                owner=under, normal=(1.0, 0.0, 0.0))
+    pl = b.u(0.08, 0.16)
+    zp = 0.17
+    base = np.array([wmax * prof(zp) * 0.7, yc - hmax * prof(zp) * 0.35, zp])
+    dp = _unit((0.55, -0.35, -0.75))
+    pelvic = b.chance(0.5)
+
+    def pectoral(sx: float, tag: str) -> None:
+      pts = [base, base + dp * pl * 0.5, base + dp * pl]
+      _flat_chain(b, "pectoral", body, pts, [pl * 0.35, pl * 0.3, pl * 0.15], [thin] * 3,
+                  rigged=fins == "rigged", owner=body, normal=(0.3, 1.0, 0.0))
+      if pelvic:
+        pz = -0.02
+        pb = np.array([wmax * prof(pz) * 0.4, yc - hmax * prof(pz) * 0.85, pz])
+        b.ell_seg(body if not spine else spine[0], pb, pb + (0.04, -0.04, -0.06), 0.025, thin,
+                  lateral=(0.0, 1.0, -1.0))
+
+    b.pair(pectoral)
+  if b.chance(0.3):
+    jaw = b.joint("jaw", head, (0.0, yc - hmax * 0.2, 0.28))
+    b.ell_seg(jaw, b.L(jaw), tip_p + (0.0, -hmax * 0.35, -0.02), wmax * 0.45, hmax * 0.25,
+              extend=1.2)
+  zc = 0.33
+  ex = wmax * prof(zc) * 0.78
+  _eye_pair(b, head, (0.0, 0.0, 0.0), (ex, yc + hmax * prof(zc) * 0.25, zc),
+            max(0.012, hmax * 0.12), b.fine_state("eyes", 0.6, 0.25))
+  b.forward = ("body", "head")
+
+
+def _build_snake(b: _Builder) -> None:
+  variant = b.pick(("snake", "snake", "cobra", "worm", "caterpillar"))
+  b.variant = variant
+  worm = variant in ("worm", "caterpillar")
+  n = b.randint(8, 20) if not worm else b.randint(5, 14)
+  rmax = b.u(0.025, 0.045) if not worm else b.u(0.04, 0.07)
+  rise = b.u(0.15, 0.35) if variant == "cobra" else 0.0
+  hump_a = b.u(0.0, 0.05) if b.chance(0.5) else 0.0
+  hump_f, hump_p = b.u(1.0, 3.0), b.u(0.0, 2 * math.pi)
+
+  def radius(s: float) -> float:
+    if worm:
+      return rmax * (1.0 - 0.45 * abs(2 * s - 1) ** 6)
+    return rmax * (0.22 + 0.78 * math.sin(math.pi * min(1.0, (s + 0.08) / 1.05)) ** 0.6)
+
+  def centre(s: float) -> np.ndarray:
+    y = radius(s) + hump_a * max(0.0, math.sin(2 * math.pi * hump_f * s + hump_p))
+    if rise:
+      y += rise * max(0.0, 1.0 - s / 0.35) ** 2
+    return np.array([0.0, y, 0.5 - s])
+
+  s_head, s0 = 0.04, 0.1
+  ss = np.linspace(s0, 0.98, n)
+  spine = b.chain("spine", None, [centre(s) for s in ss] + [centre(1.0)],
+                  [radius(s) for s in ss] + [radius(1.0) * 0.8])
+  hp = centre(s_head) + ((0.0, 0.0, 0.0) if not rise else (0.0, 0.0, 0.0))
+  if rise:
+    hp = np.array([0.0, centre(s0)[1] + 0.01, centre(s0)[2] + 0.06])
+  head = b.joint("head", spine[0], hp)
+  b.bone(spine[0], head, radius(s0), radius(s_head))
+  if worm:
+    b.end("head_end", head, hp + (0.0, 0.0, radius(0.0) * 0.6))
+    b.ell(head, hp, (radius(0.0) * 1.05, radius(0.0) * 1.0, radius(0.0) * 1.1))
+    for j in spine:
+      r = radius(0.5 - b.L(j)[2])
+      b.ell(j, b.L(j), (r * 1.1, r * 1.08, (0.88 / n) * 0.45))
+    if variant == "caterpillar":
+      legs = [j for k, j in enumerate(spine[:-1]) if k < 3 or k >= len(spine) - 4]
+
+      def stubs(sx: float, tag: str) -> None:
+        for j in legs:
+          p = b.L(j)
+          r = radius(0.5 - p[2])
+          b.cone(j, p + (r * 0.5, -r * 0.3, 0.0), (r * 0.7, 0.008, p[2]), r * 0.28, r * 0.2)
+
+      b.pair(stubs)
+  else:
+    hr = rmax * b.u(1.1, 1.5)
+    fwd = np.array([0.0, 0.0, 1.0])
+    hc = hp + fwd * hr * 0.5
+    b.ell(head, hc, (hr, hr * 0.7, hr * 1.6))
+    b._touch(head, hr * 0.7)
+    b.end("head_end", head, hc + fwd * hr * 1.1)
+    if b.chance(0.35):
+      jaw = b.joint("jaw", head, hp + (0.0, -hr * 0.25, 0.0))
+      b.ell(jaw, hc + (0.0, -hr * 0.3, hr * 0.2), (hr * 0.8, hr * 0.35, hr * 1.35))
+    if variant == "cobra":
+      k = min(range(len(spine)), key=lambda i: abs(ss[i] - 0.16))
+      p = b.L(spine[k])
+      b.ell(spine[k], p + (0.0, 0.0, -0.01), (rmax * 2.6, rmax * 2.2, rmax * 0.5),
+            _frame((0.0, 0.3, 1.0)))
+    _eye_pair(b, head, hc, (hr * 0.7, hr * 0.35, hr * 0.6), max(0.008, hr * 0.22),
+              b.fine_state("eyes", 0.5, 0.2))
+  b.forward = ("spine1", "head")
+
+
+def _build_insect(b: _Builder) -> None:
+  spider = b.chance(0.4)
+  b.variant = "spider" if spider else "insect"
+  body_y = b.u(0.12, 0.22)
+  rf = b.u(0.012, 0.02)
+  if spider:
+    cl = b.u(0.08, 0.12)
+    cw, ch = cl * b.u(0.75, 0.95), cl * b.u(0.55, 0.75)
+    root = b.joint("body", None, (0.0, body_y, 0.0))
+    b.ell(root, (0.0, body_y, 0.0), (cw, ch, cl))
+    b._touch(root, ch)
+    head = b.joint("head", root, (0.0, body_y + ch * 0.15, cl * 0.7))
+    b.ell(head, (0.0, body_y + ch * 0.1, cl * 0.85), (cw * 0.6, ch * 0.7, cl * 0.4))
+    b.end("head_end", head, (0.0, body_y + ch * 0.1, cl * 1.05))
+    al = b.u(0.12, 0.22)
+    ab = b.joint("abdomen", root, (0.0, body_y + 0.01, -cl * 0.85))
+    ac = np.array([0.0, body_y + al * 0.35, -cl - al * 0.8])
+    b.ell(ab, ac, (al * b.u(0.7, 0.9), al * b.u(0.65, 0.85), al))
+    b.bone(root, ab, ch * 0.5, ch * 0.4)
+    b._touch(ab, al * 0.5)
+    b.end("abdomen_end", ab, ac + (0.0, 0.0, -al * 0.7))
+    yaws = [b.u(55, 70), b.u(20, 35), b.u(-25, -10), b.u(-65, -45)]
+    zs = [cl * 0.6, cl * 0.2, -cl * 0.2, -cl * 0.6]
+    knee_up, femur = b.u(0.1, 0.22), b.u(0.16, 0.26)
+    hw = cw
+    palps = b.fine_state("palps", 0.6)
+    if palps != "absent":
+      pb = np.array([cw * 0.3, body_y - ch * 0.2, cl * 1.0])
+
+      def palp(sx: float, tag: str) -> None:
+        pts = [pb, pb + (0.02, 0.02, 0.05), pb + (0.03, -0.02, 0.09)]
+        b.chain("palp", head, pts, [rf * 0.8] * 3, rigged=palps == "rigged", owner=head)
+
+      b.pair(palp)
+  else:
+    tl = b.u(0.06, 0.1)
+    tw, th = tl * b.u(0.6, 0.9), tl * b.u(0.55, 0.8)
+    root = b.joint("thorax", None, (0.0, body_y, 0.0))
+    b.ell(root, (0.0, body_y, 0.0), (tw, th, tl))
+    b._touch(root, th)
+    hr = b.u(0.04, 0.065)
+    head = b.joint("head", root, (0.0, body_y + 0.01, tl + hr * 0.3))
+    hc = np.array([0.0, body_y + 0.01, tl + hr * 1.0])
+    b.ell(head, hc, (hr * 0.95, hr * 0.85, hr))
+    b.bone(root, head, th * 0.5, hr * 0.5)
+    b.end("head_end", head, hc + (0.0, 0.0, hr * 0.6))
+    n_ab = b.randint(1, 3)
+    al, aw = b.u(0.12, 0.25), b.u(0.06, 0.1)
+    a0 = np.array([0.0, body_y, -tl * 0.9])
+    pts = [a0 + (0.0, al * 0.15 * i / n_ab, -al * 1.6 * i / n_ab) for i in range(n_ab + 1)]
+    radii = [aw * (1.0 - 0.35 * (i / n_ab) ** 2) for i in range(n_ab + 1)]
+    abd = b.chain("abdomen", root, pts, [r * 0.5 for r in radii])
+    b.bone(root, abd[0], th * 0.5, radii[0] * 0.5)
+    for i in range(n_ab):
+      b.ell_seg(abd[i], pts[i], pts[i + 1], radii[i], radii[i] * 0.85, extend=1.35)
+    antennae = b.fine_state("antennae", 0.75)
+    alen = b.u(0.1, 0.25)
+    nseg = b.randint(2, 3)
+    if antennae != "absent":
+      ab0 = hc + np.array([hr * 0.35, hr * 0.55, hr * 0.6])
+
+      def antenna(sx: float, tag: str) -> None:
+        pts = _bent_points(ab0, (0.35, 0.6, 0.7), alen, nseg, (1.0, 0.0, 0.0), 30)
+        b.chain("antenna", head, pts, [rf * 0.55] * (nseg + 1), rigged=antennae == "rigged",
+                owner=head)
+
+      b.pair(antenna)
+    _eye_pair(b, head, hc, (hr * 0.65, hr * 0.3, hr * 0.5), hr * 0.35,
+              b.fine_state("eyes", 0.6, 0.0))
+    yaws = [b.u(35, 55), b.u(-5, 10), b.u(-55, -35)]
+    zs = [tl * 0.6, 0.0, -tl * 0.6]
+    knee_up, femur = b.u(0.03, 0.12), b.u(0.12, 0.2)
+    hw = tw
+  tibia = femur * b.u(1.0, 1.4)
+  tarsus = femur * b.u(0.3, 0.6)
+  for i, (yaw, z) in enumerate(zip(yaws, zs)):
+    def leg(sx: float, tag: str, yaw=yaw, z=z, i=i) -> None:
+      h = _dir(yaw, 0.0)
+      p0 = np.array([hw * 0.7, body_y - 0.01, z])
+      hip = b.joint(f"leg{i + 1}_hip", root, p0)
+      kn = b.joint(f"leg{i + 1}_knee", hip, p0 + h * femur * 0.8 + (0.0, knee_up, 0.0))
+      an_p = b.L(kn) + h * tibia * 0.45
+      an_p[1] = rf * 2.5
+      an = b.joint(f"leg{i + 1}_ankle", kn, an_p)
+      tip = b.L(an) + h * tarsus
+      tip[1] = rf * 0.8
+      b.bone(hip, kn, rf * 1.2, rf)
+      b.bone(kn, an, rf, rf * 0.8)
+      te = b.end(f"leg{i + 1}_end", an, tip)
+      if te is None:
+        b.cone(an, b.L(an), tip, rf * 0.8, rf * 0.6)
+      else:
+        b.bone(an, te, rf * 0.8, rf * 0.6)
+
+    b.pair(leg)
+  b.forward = (b.names[0], "head")
+
+
+def _build_fantasy(b: _Builder) -> None:
+  variant = b.pick(("multi_arm", "multi_head", "winged", "centaur", "naga"))
+  b.variant = variant
+  style = b.pick(("human", "creature"))
+  if variant == "multi_arm":
+    _upright(b, style, arm_pairs=b.randint(2, 3))
+  elif variant == "multi_head":
+    _upright(b, style, heads=b.randint(2, 3))
+  elif variant == "winged":
+    _upright(b, style, wings=True)
+  elif variant == "centaur":
+    _upright(b, "human", lower="horse")
+  else:
+    _upright(b, style, lower="snake")
+
+
+def _build_robot(b: _Builder) -> None:
+  """Robots and toys: rigid parts (rounded boxes, balls at the joints), one component each."""
+  variant = b.pick(("biped", "biped", "toy", "quadruped", "hexapod"))
+  b.variant = variant
+  b.rigid_only = True
+  n = b.box_n
+  toy = variant == "toy"
+  rnd = b.u(0.5, 0.8) if toy else b.u(0.08, 0.35)
+  t = b.u(0.8, 1.3) * (1.2 if toy else 1.0)
+  sn = max(6, n + 3)
+
+  def ball(j: int, r: float) -> None:
+    b.sphere(j, b.L(j), r, n=sn)
+
+  def limb(j: int, k: int, w: float, lateral=(0.0, 0.0, 1.0), overlap: float = 0.0) -> None:
+    b.box_seg(j, b.L(j), b.L(k), w, w * b_ratio, lateral=lateral, overlap=overlap,
+              rounding=rnd, n=n)
+
+  b_ratio = b.u(0.7, 1.0)
+  if variant in ("biped", "toy"):
+    leg = b.u(0.32, 0.45) if not toy else b.u(0.25, 0.35)
+    head_h = b.u(0.12, 0.18) if not toy else b.u(0.2, 0.28)
+    hw, cw, cd = 0.09 * t, b.u(0.1, 0.15) * t, b.u(0.06, 0.09) * t
+    hips = b.joint("hips", None, (0.0, leg + 0.05, 0.0))
+    b.box(hips, b.L(hips), (hw, 0.045 * t, cd * 0.8), rounding=rnd, n=n)
+    top = 1.0 - head_h
+    chest_y = leg + 0.05 + (top - leg - 0.05) * b.u(0.5, 0.65)
+    prev = hips
+    if b.chance(0.6):
+      prev = b.joint("spine1", hips, (0.0, (leg + chest_y) / 2 + 0.02, 0.0))
+      b.box(hips, (b.L(hips) + b.L(prev)) / 2, (hw * 0.7, (chest_y - leg) * 0.3, cd * 0.6),
+            rounding=rnd, n=n)
+    chest = b.joint("chest", prev, (0.0, chest_y, 0.0))
+    ch = (top - 0.03 - chest_y)
+    b.box(prev, (b.L(prev) + b.L(chest)) / 2, (hw * 0.6, np.linalg.norm(b.L(chest) - b.L(prev))
+                                               * 0.5, cd * 0.55), rounding=rnd, n=n)
+    b.box(chest, b.L(chest) + (0.0, ch * 0.45, 0.0), (cw, ch * 0.6, cd), rounding=rnd, n=n)
+    neck = b.joint("neck", chest, (0.0, top - 0.03, 0.0))
+    head = b.joint("head", neck, (0.0, top, 0.0))
+    b.box_seg(neck, b.L(neck) - (0.0, 0.02, 0.0), b.L(head) + (0.0, 0.01, 0.0), 0.025 * t,
+              0.025 * t, rounding=0.5, n=max(2, n - 1))
+    hw2, hd2 = head_h * b.u(0.4, 0.6), head_h * b.u(0.35, 0.5)
+    hc = b.L(head) + (0.0, head_h * 0.5, 0.0)
+    if toy and b.chance(0.5):
+      b.sphere(head, hc, head_h * 0.5, n=sn + 4, radii=(hw2, head_h * 0.5, hd2))
+    else:
+      b.box(head, hc, (hw2, head_h * 0.5, hd2), rounding=rnd, n=n)
+    b.box(head, hc + (0.0, head_h * 0.08, hd2 * 0.95), (hw2 * 0.7, head_h * 0.12, hd2 * 0.12),
+          rounding=0.4, n=max(2, n - 1))  # visor: the face is at +z
+    b.end("head_end", head, hc + (0.0, head_h * 0.3, 0.0))
+    ant = b.fine_state("antenna", 0.5)
+    if ant != "absent":
+      a0 = hc + (0.0, head_h * 0.45, 0.0)
+      a1 = a0 + (0.0, head_h * 0.5, -head_h * 0.1)
+      owner = head
+      if ant == "rigged":
+        owner = b.joint("antenna1", head, a0 + (0.0, head_h * 0.03, 0.0))
+        b.end("antenna_end", owner, a1)
+      b.box_seg(owner, a0 - (0.0, head_h * 0.05, 0.0), a1, 0.008, 0.008, rounding=0.5, n=2)
+      b.sphere(owner, a1, 0.02, n=sn)
+    # arms
+    ua, fa = b.u(0.14, 0.18), b.u(0.13, 0.17)
+    theta = b.u(10, 60)
+    aw = 0.03 * t
+    claws = b.fine_state("fingers", 0.6)
+    ncl = b.randint(2, 3)
+
+    def arm(sx: float, tag: str) -> None:
+      sh = b.joint("shoulder", chest, (cw + aw * 0.8, chest_y + ch * 0.85, 0.0))
+      d = _dir(0.0, -theta)
+      el = b.joint("elbow", sh, b.L(sh) + d * ua)
+      wr = b.joint("wrist", el, b.L(el) + _dir(8.0, -theta - 10) * fa)
+      ball(sh, aw * 1.5)
+      limb(sh, el, aw)
+      ball(el, aw * 1.15)
+      limb(el, wr, aw * 0.9)
+      dh = _unit(b.L(wr) - b.L(el))
+      hand_c = b.L(wr) + dh * 0.03
+      b.box_seg(wr, b.L(wr) - dh * 0.01, b.L(wr) + dh * 0.06, aw * 1.1, aw * 0.7,
+                lateral=(0.0, 0.0, 1.0), rounding=rnd, n=n)
+      if claws == "absent":
+        b.end("hand_end", wr, hand_c + dh * 0.02)
+        return
+      for k in range(ncl):
+        off = (k - (ncl - 1) / 2) * aw * 0.8
+        c0 = b.L(wr) + dh * 0.06 + np.array([0.0, 0.0, off])
+        c1 = c0 + dh * 0.04
+        c2 = c1 + _unit(dh + (0.0, -0.3, 0.0)) * 0.03
+        if claws == "rigged":
+          j1 = b.joint(f"claw{k + 1}_1", wr, c0)
+          j2 = b.joint(f"claw{k + 1}_2", j1, c1)
+          b.end(f"claw{k + 1}_end", j2, c2)
+          o1, o2 = j1, j2
+        else:
+          o1 = o2 = wr
+        b.box_seg(o1, c0 - dh * 0.008, c1, aw * 0.28, aw * 0.28, rounding=0.4, n=2)
+        b.box_seg(o2, c1, c2, aw * 0.24, aw * 0.24, rounding=0.4, n=2)
+
+    b.pair(arm)
+    lw = 0.04 * t
+    fl = b.u(0.1, 0.16)
+
+    def legf(sx: float, tag: str) -> None:
+      x = hw * 0.6
+      hip = b.joint("hip", hips, (x, leg, 0.0))
+      kn = b.joint("knee", hip, (x, leg * 0.52, 0.015))
+      an = b.joint("ankle", kn, (x, 0.05, 0.0))
+      toe = b.joint("toe", an, (x, 0.025, fl * 0.6))
+      ball(hip, lw * 1.2)
+      limb(hip, kn, lw)
+      ball(kn, lw * 1.05)
+      limb(kn, an, lw * 0.9)
+      ball(an, lw * 0.8)
+      b.box(an, (x, 0.028, fl * 0.15), (lw * 1.1, 0.028, fl * 0.4), rounding=rnd, n=n)
+      b.box(toe, (x, 0.022, fl * 0.72), (lw * 1.05, 0.022, fl * 0.22), rounding=rnd, n=n)
+      b.end("toe_end", toe, (x, 0.022, fl * 0.85))
+
+    b.pair(legf)
+    b.forward = ("ankle.L", "toe.L")
+    return
+  # four or six legs: a horizontal body
+  L = b.u(0.4, 0.6)
+  lh = b.u(0.25, 0.4)
+  bw, bh = b.u(0.1, 0.15) * t, b.u(0.07, 0.11) * t
+  y = lh + bh * 0.5
+  if variant == "quadruped":
+    root = b.joint("hips", None, (0.0, y, -L / 2))
+    prev = root
+    if b.chance(0.5):
+      prev = b.joint("spine1", root, (0.0, y, 0.0))
+    chest = b.joint("chest", prev, (0.0, y, L / 2))
+    b.box(root, (0.0, y, -L / 4 - 0.01), (bw, bh, L / 4 + 0.05), rounding=rnd, n=n)
+    b.box(chest if prev == root else prev, (0.0, y, L / 4 + 0.01), (bw, bh, L / 4 + 0.05),
+          rounding=rnd, n=n)
+    neck = b.joint("neck", chest, (0.0, y + bh * 0.8, L / 2 + 0.03))
+    head = b.joint("head", neck, (0.0, y + bh * 0.8 + 0.08, L / 2 + 0.08))
+    b.box_seg(neck, b.L(neck), b.L(head), 0.03, 0.03, rounding=0.5, n=max(2, n - 1))
+    hs = b.u(0.06, 0.09)
+    b.box(head, b.L(head) + (0.0, 0.0, hs * 0.8), (hs * 0.9, hs * 0.8, hs * 1.3), rounding=rnd, n=n)
+    b.box(head, b.L(head) + (0.0, hs * 0.2, hs * 2.1), (hs * 0.6, hs * 0.15, hs * 0.05),
+          rounding=0.4, n=2)
+    b.end("head_end", head, b.L(head) + (0.0, 0.0, hs * 1.6))
+    mounts = [(chest, "front", L / 2 - 0.04), (root, "back", -L / 2 + 0.04)]
+    if b.chance(0.5):
+      t1 = b.joint("tail1", root, (0.0, y + bh * 0.5, -L / 2 - 0.04))
+      t2 = b.joint("tail2", t1, (0.0, y + bh * 0.5 + 0.06, -L / 2 - 0.12))
+      b.end("tail_end", t2, (0.0, y + bh * 0.5 + 0.1, -L / 2 - 0.2))
+      b.box_seg(t1, b.L(t1), b.L(t2), 0.015, 0.015, rounding=0.5, n=2, overlap=0.01)
+      b.box_seg(t2, b.L(t2), b.L(t2) + (0.0, 0.04, -0.08), 0.012, 0.012, rounding=0.5, n=2)
+  else:
+    root = b.joint("body", None, (0.0, y, 0.0))
+    b.box(root, (0.0, y, 0.0), (bw, bh, L / 2), rounding=rnd, n=n)
+    head = b.joint("head", root, (0.0, y + bh * 0.3, L / 2))
+    hs = b.u(0.05, 0.08)
+    b.box(head, b.L(head) + (0.0, 0.0, hs * 0.6), (hs * 1.2, hs * 0.7, hs), rounding=rnd, n=n)
+    b.end("head_end", head, b.L(head) + (0.0, 0.0, hs * 1.2))
+    mounts = [(root, "leg1", L * 0.35), (root, "leg2", 0.0), (root, "leg3", -L * 0.35)]
+  lw = 0.025 * t
+  six = variant == "hexapod"
+
+  for parent, nm, z in mounts:
+    def legf(sx: float, tag: str, parent=parent, nm=nm, z=z) -> None:
+      x = bw + lw
+      hip = b.joint(f"{nm}_hip", parent, (x, y - bh * 0.3, z))
+      if six:
+        kn = b.joint(f"{nm}_knee", hip, (x + 0.12, y + 0.06, z + z * 0.2))
+        ft = b.joint(f"{nm}_foot", kn, (x + 0.2, 0.03, z + z * 0.3))
+      else:
+        kn = b.joint(f"{nm}_knee", hip, (x, lh * 0.5, z + (0.03 if nm == "back" else -0.02)))
+        ft = b.joint(f"{nm}_foot", kn, (x, 0.03, z))
+      ball(hip, lw * 1.4)
+      limb(hip, kn, lw, lateral=(1.0, 0.0, 0.0))
+      ball(kn, lw * 1.1)
+      limb(kn, ft, lw * 0.85, lateral=(1.0, 0.0, 0.0))
+      b.box(ft, b.L(ft) + (0.0, -0.005, 0.01), (lw * 1.2, 0.025, lw * 1.6), rounding=rnd, n=n)
+      b.end(f"{nm}_end", ft, b.L(ft) + (0.0, -0.005, lw * 1.2))
+
+    b.pair(legf)
+  b.forward = (b.names[0], "head")
+
+
+def _build_blob(b: _Builder) -> None:
+  """Blobs rigged with a vertical chain of 2-4 joints (as several real game characters are)."""
+  n = b.randint(2, 4)
+  shape = b.pick(("pear", "round", "tall", "mushroom"))
+  b.variant = shape
+  w0 = b.u(0.28, 0.45)
+  prof = {"pear": [1.0, 0.8, 0.65, 0.55], "round": [0.9, 1.0, 0.95, 0.8],
+          "tall": [0.7, 0.68, 0.66, 0.64], "mushroom": [0.55, 0.6, 1.1, 1.25]}[shape]
+  widths = np.interp(np.linspace(0, 3, n), range(4), prof) * w0 * np.array(
+      [b.u(0.9, 1.1) for _ in range(n)])
+  edges = np.linspace(0.0, 1.0, n + 1)
+  bh = 1.0 / n
+  names = ("body", "head", "head2", "head3")
+  depth = b.u(0.75, 1.0)
+  js, prev = [], None
+  for i in range(n):
+    prev = b.joint(names[i], prev, (0.0, edges[i] + bh * (0.35 if i else 0.25), 0.0))
+    js.append(prev)
+    b.ell(prev, (0.0, edges[i] + bh * 0.5, 0.0), (widths[i], bh * 0.72, widths[i] * depth))
+    b._touch(prev, widths[i] * 0.5)
+  b.end("top", js[-1], (0.0, 1.0 - bh * 0.2, 0.0))
+  top = js[-1]
+  eye_y = 0.55 if n > 2 else 0.6
+  owner = js[min(n - 1, int(eye_y / bh))]
+  wy = float(np.interp(eye_y, edges[:-1] + bh * 0.5, widths))
+  er = w0 * b.u(0.12, 0.22)
+  x = wy * 0.35
+  zs = wy * depth * math.sqrt(max(0.05, 1 - 0.35 ** 2 - ((eye_y - (int(eye_y / bh) + 0.5) * bh)
+                                                         / (bh * 0.72)) ** 2))
+  _eye_pair(b, owner, (0.0, 0.0, 0.0), (x, eye_y, zs - er * 0.3), er, b.fine_state("eyes", 0.75,
+                                                                                    0.0))
+  if b.chance(0.6):  # a mouth or nose bump at the front
+    b.ell(owner, (0.0, eye_y - 0.12, wy * depth * 0.85), (wy * 0.25, 0.04, wy * 0.2))
+  if b.chance(0.5):  # stubby feet, unrigged
+    fw = w0 * b.u(0.2, 0.3)
+
+    def foot(sx: float, tag: str) -> None:
+      b.ell(js[0], (widths[0] * 0.45, fw * 0.45, widths[0] * 0.35), (fw, fw * 0.5, fw * 1.3))
+
+    b.pair(foot)
+  if b.chance(0.4) and n >= 2:  # little arms
+    mid = js[n // 2 - (1 if n == 2 else 0)]
+    y = b.L(mid)[1]
+    wm = float(np.interp(y, edges[:-1] + bh * 0.5, widths))
+    al = w0 * b.u(0.3, 0.6)
+
+    def arm(sx: float, tag: str) -> None:
+      p0 = np.array([wm * 0.8, y, 0.0])
+      b.cone(mid, p0, p0 + np.array([al, -al * 0.6, al * 0.2]), w0 * 0.1, w0 * 0.08)
+
+    b.pair(arm)
+  if b.chance(0.4):  # ears or antennae on top, unrigged
+    el = b.u(0.1, 0.25)
+
+    def ear(sx: float, tag: str) -> None:
+      p0 = np.array([widths[-1] * 0.4, 1.0 - bh * 0.25, 0.0])
+      b.ell_seg(top, p0, p0 + np.array([el * 0.4, el, -0.02]), el * 0.25, el * 0.1, extend=1.2)
+
+    b.pair(ear)
+  b.forward = None
+
+
+_BUILDERS = {"humanoid": _build_humanoid, "biped": _build_biped, "quadruped": _build_quadruped,
+             "bird": _build_bird, "fish": _build_fish, "snake": _build_snake,
+             "insect": _build_insect, "fantasy": _build_fantasy, "robot": _build_robot,
+             "blob": _build_blob}
+
+
+# ============================================================================== meshing
+
+
+_TYPICAL_SIZE = {"humanoid": 1.75, "biped": 1.2, "quadruped": 1.2, "bird": 0.5, "fish": 0.6,
+                 "snake": 1.5, "insect": 0.2, "fantasy": 2.0, "robot": 1.5, "blob": 0.8}
+
+
+def _pack(b: _Builder, cfg: ProceduralConfig) -> tuple[_Parts, float]:
+  """Packs the implicit parts, thickening those thinner than `min_radius_cells` grid cells;
+  returns the parts and the grid spacing."""
+  C, E = len(b.cones), len(b.ells)
+  ca = np.array([c[1] for c in b.cones]).reshape(C, 3)
+  cb = np.array([c[2] for c in b.cones]).reshape(C, 3)
+  cra = np.array([c[3] for c in b.cones], np.float64)
+  crb = np.array([c[4] for c in b.cones], np.float64)
+  ec = np.array([e[1] for e in b.ells]).reshape(E, 3)
+  eR = np.array([e[2] for e in b.ells]).reshape(E, 3, 3)
+  er = np.array([e[3] for e in b.ells]).reshape(E, 3)
+  owner = np.array([c[0] for c in b.cones] + [e[0] for e in b.ells], np.int64)
+  probe = _Parts(ca, cb, cra, crb, ec, eR, er, owner, np.ones(C + E), cfg.blend)
+  lo, hi = probe.bounds()
+  h = float(np.max(hi - lo)) / cfg.resolution
+  rmin = cfg.min_radius_cells * h
+  cra, crb = np.maximum(cra, rmin), np.maximum(crb, rmin)
+  er = np.maximum(er, rmin)
+  size = np.concatenate([0.5 * (cra + crb), np.median(er, axis=1) if E else np.zeros(0)])
+  if E:  # a flat part (fin, ear, membrane) blends at the scale of its thickness, not its span
+    size[C:] = np.minimum(size[C:], 2.5 * er.min(1))
+  return _Parts(ca, cb, cra, crb, ec, eR, er, owner, size, cfg.blend), h
+
+
+def _implicit_surface(parts: _Parts, h: float) -> tuple[np.ndarray, np.ndarray]:
+  from skimage.measure import marching_cubes
+
+  lo, hi = parts.bounds()
+  pad = 3 * h + float(parts.k.max(initial=0.0))
+  lo, hi = lo - pad, hi + pad
+  block = 8
+  shape = tuple(int(math.ceil((hi[a] - lo[a]) / h / block)) * block + block for a in range(3))
+  vol = parts.sample_grid(lo, h, shape, block)
+  v, f, _, _ = marching_cubes(vol, 0.0, spacing=(h, h, h), allow_degenerate=False)
+  v = v.astype(np.float64) + lo
+  f = f.astype(np.int64)
+  if _signed_volume(v, f) < 0:
+    f = f[:, ::-1]
+  return v, f
+
+
+def _decimate(v: np.ndarray, f: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
+  import fast_simplification
+
+  if len(f) > target:
+    v, f = fast_simplification.simplify(v, f.astype(np.int32), target_count=int(target))
+  return _clean(np.asarray(v, np.float64), np.asarray(f, np.int64))
+
+
+def _zone_faces(v: np.ndarray, f: np.ndarray, centres: np.ndarray,
+                radii: np.ndarray) -> np.ndarray:
+  """Faces whose centroid lies within radii[j] of some centres[j]."""
+  c = v[f].mean(1)
+  out = np.zeros(len(f), bool)
+  for s in range(0, len(c), 20_000):
+    d = np.linalg.norm(c[s:s + 20_000, None, :] - centres[None], axis=2)
+    out[s:s + 20_000] = np.any(d < radii[None], axis=1)
+  return out
+
+
+def _skin(parts: _Parts, v: np.ndarray, f: np.ndarray, parents: np.ndarray,
+          cfg: ProceduralConfig) -> np.ndarray:
+  """Skin weights of the implicit surface's vertices (see the module docstring)."""
+  J = len(parents)
+  D = parts.distances(v)
+  near = np.argmin(D, axis=1)
+  dmin = D[np.arange(len(v)), near]
+  size = parts.size
+  tau = cfg.weight_blend * np.minimum(size[None, :], size[near][:, None])
+  w = np.clip(1.0 - (D - dmin[:, None]) / tau, 0.0, 1.0) ** 2
+  adj = np.eye(J, dtype=bool)
+  child = np.flatnonzero(parents >= 0)
+  adj[child, parents[child]] = True
+  adj[parents[child], child] = True
+  owner = parts.owner
+  w *= adj[owner[near]][:, owner]
+  onehot = np.zeros((len(owner), J))
+  onehot[np.arange(len(owner)), owner] = 1.0
+  W = w @ onehot
+  A = _adjacency(f, len(v))
+  for _ in range(2):
+    W = 0.5 * W + 0.5 * (A @ W)
+  return W
+
+
+def _limit_influences(W: np.ndarray, k: int, floor: float = 0.01) -> np.ndarray:
+  W = W / np.maximum(W.sum(1, keepdims=True), 1e-30)
+  if W.shape[1] > k:
+    kth = -np.partition(-W, k - 1, axis=1)[:, k - 1:k]
+    # ties at the k-th value: keep the first k by index
+    keep = W > kth
+    short = k - keep.sum(1)
+    tie = (W == kth) & ~keep
+    order = np.cumsum(tie, axis=1)
+    keep |= tie & (order <= short[:, None])
+    W = np.where(keep, W, 0.0)
+  W = np.where(W >= floor, W, 0.0)
+  top = np.argmax(W, axis=1)
+  empty = W.sum(1) <= 0
+  W[empty, top[empty]] = 1.0
+  return W / W.sum(1, keepdims=True)
+
+
+def _components(f: np.ndarray, n: int) -> int:
+  import scipy.sparse as sp
+  from scipy.sparse.csgraph import connected_components
+
+  e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
+  A = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+  return int(connected_components(A, directed=False)[0])
+
+
+def _mesh_character(b: _Builder, cfg: ProceduralConfig, target: int) -> tuple[
+    np.ndarray, np.ndarray, np.ndarray, dict]:
+  J = len(b.names)
+  parents = np.asarray(b.parents, np.int64)
+  joints = np.asarray(b.pos)
+  verts, faces, weights = [], [], []
+  info: dict = {}
+  rigid_faces = sum(len(r[1]) for r in b.rigid)
+  if b.cones or b.ells:
+    parts, h = _pack(b, cfg)
+    v, f = _implicit_surface(parts, h)
+    info["marching_cubes_faces"] = int(len(f))
+    budget = max(600, target - rigid_faces)
+    project = lambda x: parts.project(x, 0.5 * h)  # noqa: E731
+    if cfg.remesh == "adaptive":
+      has_child = np.zeros(J, bool)
+      has_child[parents[parents >= 0]] = True
+      jr = np.asarray(b.jrad)
+      zj = np.flatnonzero(has_child & (jr > 0))
+      centres = joints[zj]
+      radii = np.maximum(cfg.joint_zone * jr[zj], 2.5 * h)
+      if len(zj):
+        sample = np.arange(0, len(f), max(1, len(f) // 20_000))
+        frac = float(_zone_faces(v, f[sample], centres, radii).mean())
+      else:
+        frac = 0.0
+      v, f = _decimate(v, f, max(400, int(budget / (1.0 + 3.3 * frac))))
+      if len(zj):
+        v, f = _refine(v, f, _zone_faces(v, f, centres, radii), project)
+    else:
+      v, f = _decimate(v, f, budget)
+      v = _relax(v, f, project)
+    v, f = _clean(v, f)
+    verts.append(v)
+    faces.append(f)
+    weights.append(_skin(parts, v, f, parents, cfg))
+    info["bone_radii"] = np.maximum(np.asarray(b.bone_radii), cfg.min_radius_cells * h)
+  else:
+    info["bone_radii"] = np.asarray(b.bone_radii)
+  for v, f, owner in b.rigid:
+    W = np.zeros((len(v), J))
+    for j, w in owner.items():
+      W[:, j] += w
+    verts.append(np.asarray(v, np.float64))
+    faces.append(np.asarray(f, np.int64))
+    weights.append(W)
+  offsets = np.cumsum([0] + [len(v) for v in verts[:-1]])
+  V = np.concatenate(verts)
+  F = np.concatenate([f + o for f, o in zip(faces, offsets)])
+  W = _limit_influences(np.concatenate(weights), cfg.max_influences)
+  return V, F, W, info
+
+
+# ================================================================================ the API
+
+
+def derive_seed(seed: int, index: int) -> int:
+  """The seed of character `index` of a run started with `seed` (readable: seed·10⁶ + index)."""
+  if index < 0 or index >= 1_000_000:
+    raise InputError(None, f"character index {index} outside 0..999999")
+  return int(seed) * 1_000_000 + int(index)
+
+
+def pick_category(seed: int, cfg: ProceduralConfig = ProceduralConfig()) -> str:
+  """The category `generate(seed)` makes when it is given none."""
+  w = np.asarray(cfg.category_weights or DEFAULT_CATEGORY_WEIGHTS, np.float64)
+  rng = np.random.default_rng([int(seed), 0xCA7])
+  return CATEGORIES[int(rng.choice(len(CATEGORIES), p=w / w.sum()))]
+
+
+def character_name(seed: int, category: str | None = None,
+                   cfg: ProceduralConfig = ProceduralConfig()) -> str:
+  category = pick_category(seed, cfg) if category is None else category
+  return f"{category}_{int(seed):06d}"
+
+
+def _check_args(seed: int, category: str | None, cfg: ProceduralConfig) -> str:
+  if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+    raise InputError(None, f"seed must be a non-negative integer, got {seed!r}")
+  if category is None:
+    return pick_category(seed, cfg)
+  if category not in CATEGORIES:
+    raise InputError(None, f"unknown category {category!r}; choose from {', '.join(CATEGORIES)}")
+  return category
+
+
+def _build(seed: int, category: str, cfg: ProceduralConfig) -> tuple[_Builder, int]:
+  rng = np.random.default_rng([int(seed), CATEGORIES.index(category)])
+  lo, hi = cfg.faces
+  target = int(round(math.exp(rng.uniform(math.log(lo), math.log(hi)))))
+  b = _Builder(rng, cfg)
+  b.box_n = int(np.clip(round(math.sqrt(target / 40 / 12)), 2, 8))
+  _BUILDERS[category](b)
+  return b, target
+
+
+def sample_skeleton(seed: int, *, category: str | None = None,
+                    cfg: ProceduralConfig = ProceduralConfig()) -> Skeleton:
+  """The skeleton `generate` would make (same joints and hierarchy), without meshing; in the
+  builder's unit frame (before the character's scale and placement).  Fast: for statistics."""
+  category = _check_args(seed, category, cfg)
+  b, _ = _build(seed, category, cfg)
+  return Skeleton(np.asarray(b.pos), np.asarray(b.parents), tuple(b.names))
+
+
+def generate(seed: int, *, category: str | None = None,
+             cfg: ProceduralConfig = ProceduralConfig()) -> Character:
+  """One character, a pure function of (seed, category, cfg).  `category` None picks one from
+  the seed (`pick_category`)."""
+  category = _check_args(seed, category, cfg)
+  b, target = _build(seed, category, cfg)
+  scale = _TYPICAL_SIZE[category] * float(b.rng.uniform(0.7, 1.4))
+  V, F, W, info = _mesh_character(b, cfg, target)
+  joints = np.asarray(b.pos) * scale
+  V = V * scale
+  shift = np.array([0.0, -V[:, 1].min(), -0.5 * (V[:, 2].min() + V[:, 2].max())])
+  V = V + shift
+  joints = joints + shift
+  skeleton = Skeleton(joints, np.asarray(b.parents), tuple(b.names))
+  rig = Rig(skeleton, W)
+  extent = float(np.max(V.max(0) - V.min(0)))
+  br = info["bone_radii"] * scale
+  name = character_name(seed, category)
+  meta = {
+      "name": name, "category": category, "seed": int(seed), "variant": b.variant,
+      "generator": "jaxskel.data.procedural", "generator_version": GENERATOR_VERSION,
+      "num_joints": int(skeleton.num_joints), "num_vertices": int(len(V)),
+      "num_faces": int(len(F)), "num_components": _components(F, len(V)),
+      "target_faces": int(target), "remesh": cfg.remesh, "end_joints": bool(b.ends),
+      "fine_parts": dict(sorted(b.fine.items())),
+      "forward": list(b.forward) if b.forward else None,
+      "bone_radius_p05": float(np.percentile(br, 5) / extent) if len(br) else None,
+      "height": float(V[:, 1].max()), "extent": extent,
+      "config": {k: (list(v) if isinstance(v, tuple) else v)
+                 for k, v in dataclasses.asdict(cfg).items()},
+  }
+  if "marching_cubes_faces" in info:
+    meta["marching_cubes_faces"] = info["marching_cubes_faces"]
+  return Character(name, category, int(seed), Mesh(V, F), rig, meta)
+
+
+def character_paths(out_dir: str | os.PathLike, name: str) -> list[Path]:
+  """The three files of a character: NAME.obj, NAME_rig.txt, NAME.json."""
+  out = Path(out_dir)
+  return [out / f"{name}.obj", out / f"{name}_rig.txt", out / f"{name}.json"]
+
+
+def write_character(character: Character, out_dir: str | os.PathLike) -> list[Path]:
+  """Writes NAME.obj, NAME_rig.txt (rig_info with skin lines) and NAME.json (metadata), each
+  atomically; the JSON last, so its presence marks a complete character."""
+  obj, rig, meta = character_paths(out_dir, character.name)
+  atomic.write_text(obj, format_obj(character.mesh.vertices, character.mesh.faces))
+  atomic.write_text(rig, format_rig_info(character.rig))
+  atomic.write_text(meta, json.dumps(character.meta, indent=2, sort_keys=True) + "\n")
+  return [obj, rig, meta]
+
+
+def generate_many(n: int, seed: int, *, category: str | None = None,
+                  out_dir: str | os.PathLike,
+                  cfg: ProceduralConfig = ProceduralConfig(),
+                  progress: Callable[[int, Character | None, list[Path]], None] | None = None
+                  ) -> list[Path]:
+  """Generates characters 0..n-1 of run `seed` (character i uses ``derive_seed(seed, i)``)
+  into `out_dir` and returns their files, three per character in order.  Characters whose
+  three files already exist are skipped, so an interrupted run resumes where it stopped.
+  `progress(i, character or None if skipped, paths)` is called after each one."""
+  if n < 0 or n > 1_000_000:
+    raise InputError(None, f"n must be in 0..1000000, got {n}")
+  if category is not None and category not in CATEGORIES:
+    raise InputError(None, f"unknown category {category!r}; choose from {', '.join(CATEGORIES)}")
+  out: list[Path] = []
+  for i in range(n):
+    s = derive_seed(seed, i)
+    cat = category or pick_category(s, cfg)
+    paths = character_paths(out_dir, character_name(s, cat))
+    if all(p.is_file() for p in paths):
+      ch = None
+    else:
+      ch = generate(s, category=cat, cfg=cfg)
+      paths = write_character(ch, out_dir)
+    out += paths
+    if progress is not None:
+      progress(i, ch, paths)
+  return out

@@ -62,39 +62,45 @@ def orient_closed_components(vertices: np.ndarray, faces: np.ndarray) -> tuple[n
 
 
 def subdivide_to_edge(tris: np.ndarray, ids: np.ndarray, max_edge: float,
-                      max_levels: int = 12) -> tuple[np.ndarray, np.ndarray]:
-  """Splits triangles (T × 3 × 3) into four at their edge midpoints until no edge is longer than
-  `max_edge`.  Returns the pieces and, for each, the index of the triangle it came from.  The
-  pieces cover the original triangles, so distances to them are distances to the mesh."""
+                      max_levels: int = 64) -> tuple[np.ndarray, np.ndarray]:
+  """Splits triangles (T × 3 × 3) by longest-edge bisection until no edge is longer than
+  `max_edge` (slivers get O(length) pieces, not O(length²)).  Returns the pieces and, for each,
+  the index of the triangle it came from.  The pieces cover the original triangles, so
+  distances to them are distances to the mesh."""
   done_t, done_i = [], []
   t, i = np.asarray(tris), np.asarray(ids)
   for _ in range(max_levels):
-    e = np.max(np.linalg.norm(t - t[:, [1, 2, 0]], axis=2), axis=1)
-    small = e <= max_edge
+    e = np.linalg.norm(t - t[:, [1, 2, 0]], axis=2)  # edge s: vertex s -> s + 1
+    small = e.max(axis=1) <= max_edge
     done_t.append(t[small])
     done_i.append(i[small])
-    t, i = t[~small], i[~small]
+    t, i, e = t[~small], i[~small], e[~small]
     if len(t) == 0:
       break
-    a, b, c = t[:, 0], t[:, 1], t[:, 2]
-    ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
-    t = np.concatenate([np.stack(s, 1) for s in ((a, ab, ca), (ab, b, bc), (ca, bc, c),
-                                                 (ab, bc, ca))])
-    i = np.tile(i, 4)
+    s = np.argmax(e, axis=1)  # rotate so that the longest edge is v0 -> v1
+    rot = (np.arange(3)[None, :] + s[:, None]) % 3
+    t = np.take_along_axis(t, rot[:, :, None], axis=1)
+    m = (t[:, 0] + t[:, 1]) / 2
+    t = np.concatenate([np.stack([t[:, 0], m, t[:, 2]], 1), np.stack([m, t[:, 1], t[:, 2]], 1)])
+    i = np.tile(i, 2)
   done_t.append(t)
   done_i.append(i)
   return np.concatenate(done_t), np.concatenate(done_i)
 
 
 def closest_point_triangle(p, a, b, c, xp=jnp):
-  """Closest points on triangles (a, b, c) to points p (broadcasting ... × 3), Ericson's
-  region tests.  `xp` is jax.numpy or numpy."""
-  dot = lambda u, v: xp.sum(u * v, axis=-1)
-  ab, ac, ap = b - a, c - a, p - a
+  """Closest points on triangles (a, b, c) to points p, Ericson's Voronoi-region tests.
+
+  Structure of arrays: p, a, b, c are each a 3-tuple (x, y, z) of broadcasting arrays (XLA
+  vectorises this layout ~10x better than a trailing axis of 3).  `xp` is jax.numpy or numpy.
+  Returns the closest point as a 3-tuple.
+  """
+  sub = lambda u, v: (u[0] - v[0], u[1] - v[1], u[2] - v[2])
+  dot = lambda u, v: u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+  ab, ac = sub(b, a), sub(c, a)
+  ap, bp, cp = sub(p, a), sub(p, b), sub(p, c)
   d1, d2 = dot(ab, ap), dot(ac, ap)
-  bp = p - b
   d3, d4 = dot(ab, bp), dot(ac, bp)
-  cp = p - c
   d5, d6 = dot(ab, cp), dot(ac, cp)
   va = d3 * d6 - d5 * d4
   vb = d5 * d2 - d1 * d6
@@ -103,26 +109,33 @@ def closest_point_triangle(p, a, b, c, xp=jnp):
   def safe(x):
     return xp.where(x == 0, 1, x)
 
-  # face interior
+  # the closest point is a + s·ab + t·ac; regions from lowest to highest priority, so that
+  # the result follows Ericson's order of tests (a, b, ab, c, ac, bc, face)
   denom = safe(va + vb + vc)
-  v, w = vb / denom, vc / denom
-  q = a + ab * v[..., None] + ac * w[..., None]
-  # edge bc
+  s, t = vb / denom, vc / denom  # face interior
   t_bc = (d4 - d3) / safe((d4 - d3) + (d5 - d6))
-  q = xp.where(((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0))[..., None],
-               b + (c - b) * t_bc[..., None], q)
-  # edge ac
+  m = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)  # edge bc
+  s, t = xp.where(m, 1 - t_bc, s), xp.where(m, t_bc, t)
   t_ac = d2 / safe(d2 - d6)
-  q = xp.where(((vb <= 0) & (d2 >= 0) & (d6 <= 0))[..., None], a + ac * t_ac[..., None], q)
-  # vertex c
-  q = xp.where(((d6 >= 0) & (d5 <= d6))[..., None], c, q)
-  # edge ab
+  m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)  # edge ac
+  s, t = xp.where(m, 0, s), xp.where(m, t_ac, t)
+  m = (d6 >= 0) & (d5 <= d6)  # vertex c
+  s, t = xp.where(m, 0, s), xp.where(m, 1, t)
   t_ab = d1 / safe(d1 - d3)
-  q = xp.where(((vc <= 0) & (d1 >= 0) & (d3 <= 0))[..., None], a + ab * t_ab[..., None], q)
-  # vertices b, a (Ericson's order of tests: a, b, ab, c, ac, bc, face)
-  q = xp.where(((d3 >= 0) & (d4 <= d3))[..., None], b, q)
-  q = xp.where(((d1 <= 0) & (d2 <= 0))[..., None], a, q)
-  return q
+  m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)  # edge ab
+  s, t = xp.where(m, t_ab, s), xp.where(m, 0, t)
+  m = (d3 >= 0) & (d4 <= d3)  # vertex b
+  s, t = xp.where(m, 1, s), xp.where(m, 0, t)
+  m = (d1 <= 0) & (d2 <= 0)  # vertex a
+  s, t = xp.where(m, 0, s), xp.where(m, 0, t)
+  return tuple(a[i] + s * ab[i] + t * ac[i] for i in range(3))
+
+
+def closest_points(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
+  """numpy: closest points (M × 3) on triangles tris (M × 3 × 3) to points (M × 3)."""
+  p = tuple(points[:, i] for i in range(3))
+  a, b, c = (tuple(tris[:, j, i] for i in range(3)) for j in range(3))
+  return np.stack(closest_point_triangle(p, a, b, c, xp=np), axis=1)
 
 
 @functools.lru_cache(maxsize=None)
@@ -131,20 +144,22 @@ def _box_offsets(k: int) -> np.ndarray:
   return np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
 
 
-@functools.partial(jax.jit, static_argnames=("k", "n"))
-def _band_chunk(tris, lo, ids, best_d2, best_id, *, k, n):
+@functools.partial(jax.jit, static_argnames=("k", "n", "band"))
+def _band_chunk(tris, lo, ids, best_d2, best_id, *, k, n, band):
   """One chunk of the narrow band: for each triangle (C × 3 × 3, voxel units) the k³ voxel
   centres from `lo`; returns the running (min squared distance, argmin triangle) per voxel."""
-  off = jnp.asarray(_box_offsets(k))
-  idx = lo[:, None, :] + off[None]
-  ok = jnp.all((idx >= 0) & (idx < n), axis=-1) & (ids[:, None] >= 0)
-  p = idx.astype(jnp.float32)
-  a, b, c = tris[:, None, 0], tris[:, None, 1], tris[:, None, 2]
+  off = _box_offsets(k)
+  idx = tuple(lo[:, i:i + 1] + off[None, :, i] for i in range(3))  # (C, k³) each
+  ok = (ids[:, None] >= 0)
+  for x in idx:
+    ok = ok & (x >= 0) & (x < n)
+  p = tuple(x.astype(jnp.float32) for x in idx)
+  a, b, c = (tuple(tris[:, j, i:i + 1] for i in range(3)) for j in range(3))
   q = closest_point_triangle(p, a, b, c)
-  d2 = jnp.sum((p - q) ** 2, axis=-1)
-  flat = jnp.where(ok, (idx[..., 0] * n + idx[..., 1]) * n + idx[..., 2], n ** 3).reshape(-1)
-  d2 = d2.reshape(-1)
-  tid = jnp.broadcast_to(ids[:, None], ok.shape).reshape(-1)
+  d2 = ((p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2).reshape(-1)
+  ok = ok.reshape(-1) & (d2 <= band * band)
+  flat = jnp.where(ok, ((idx[0] * n + idx[1]) * n + idx[2]).reshape(-1), n ** 3)
+  tid = jnp.broadcast_to(ids[:, None], idx[0].shape).reshape(-1)
   cmin = jnp.full(n ** 3, jnp.inf, jnp.float32).at[flat].min(d2, mode="drop")
   big = jnp.iinfo(jnp.int32).max
   cand = jnp.where(d2 <= cmin[jnp.minimum(flat, n ** 3 - 1)], tid, big)
@@ -159,9 +174,8 @@ def band_distances(tris_vox: np.ndarray, *, n: int, band: float, max_edge: float
   voxel within `band` voxels of the surface, and that triangle's index.
 
   tris_vox: T × 3 × 3 triangle corners in voxel coordinates (voxel centres at integers).
-  Returns (d2, tri) of shape (n³,): d2 is exact where d2 <= band², an upper bound (the distance
-  to some triangle) or inf elsewhere; tri is the triangle index (int32, meaningful where d2 is
-  finite).
+  Returns (d2, tri) of shape (n³,): d2 is exact where d2 <= band², inf elsewhere; tri is the
+  nearest triangle's index (int32) where d2 is finite.
   """
   t = np.asarray(tris_vox, np.float64)
   sub, ids = subdivide_to_edge(t, np.arange(len(t), dtype=np.int32), max_edge)
@@ -176,7 +190,8 @@ def band_distances(tris_vox: np.ndarray, *, n: int, band: float, max_edge: float
     lo_c = np.zeros((chunk, 3), np.int32)
     id_c = np.full(chunk, -1, np.int32)
     tri_c[: e - s], lo_c[: e - s], id_c[: e - s] = sub32[s:e], lo[s:e], ids[s:e]
-    best_d2, best_id = _band_chunk(tri_c, lo_c, id_c, best_d2, best_id, k=k, n=n)
+    best_d2, best_id = _band_chunk(tri_c, lo_c, id_c, best_d2, best_id, k=k, n=n,
+                                   band=float(band))
   return np.asarray(best_d2), np.asarray(best_id)
 
 
@@ -192,18 +207,129 @@ def orthonormal_frames(n: np.ndarray, xp=np):
   return t1, t2
 
 
-def ray_triangle(origins, dirs, a, b, c, eps=1e-12):
-  """Möller-Trumbore: distance t along each ray (origins, dirs) to triangle (a, b, c), all
-  (M × 3) numpy; inf where there is no hit with t > 0.  Edges count as hits (closed triangles)."""
-  e1, e2 = b - a, c - a
-  pv = np.cross(dirs, e2)
-  det = np.einsum("ij,ij->i", e1, pv)
-  ok = np.abs(det) > eps * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
-  inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-  tv = origins - a
-  u = np.einsum("ij,ij->i", tv, pv) * inv
-  qv = np.cross(tv, e1)
-  v = np.einsum("ij,ij->i", dirs, qv) * inv
-  t = np.einsum("ij,ij->i", e2, qv) * inv
-  hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+class TriangleTable:
+  """Per-triangle corner a and edges e1 = b - a, e2 = c - a as separate float64 columns, for
+  fast gathers in `ray_triangle`."""
+
+  def __init__(self, tris: np.ndarray):
+    t = np.asarray(tris, np.float64)
+    self.a = [np.ascontiguousarray(t[:, 0, i]) for i in range(3)]
+    self.e1 = [np.ascontiguousarray(t[:, 1, i] - t[:, 0, i]) for i in range(3)]
+    self.e2 = [np.ascontiguousarray(t[:, 2, i] - t[:, 0, i]) for i in range(3)]
+
+
+def ray_triangle(origins: np.ndarray, dirs: np.ndarray, table: TriangleTable, tri: np.ndarray,
+                 eps: float = 1e-9) -> np.ndarray:
+  """Möller-Trumbore in float64: distance t along each ray (origins, dirs: M × 3) to triangle
+  `tri` (M,) of `table`; inf where it misses or t <= 0.  Triangles are closed and widened by
+  `eps` in barycentric terms, so that a ray through a shared edge or vertex hits at least one of
+  the triangles there (a double hit is harmless to a first-hit query)."""
+  ox, oy, oz = origins[:, 0], origins[:, 1], origins[:, 2]
+  dx, dy, dz = dirs[:, 0], dirs[:, 1], dirs[:, 2]
+  e1x, e1y, e1z = (c[tri] for c in table.e1)
+  e2x, e2y, e2z = (c[tri] for c in table.e2)
+  px, py, pz = dy * e2z - dz * e2y, dz * e2x - dx * e2z, dx * e2y - dy * e2x
+  det = e1x * px + e1y * py + e1z * pz
+  ok = det != 0
+  inv = 1.0 / np.where(ok, det, 1.0)
+  tx, ty, tz = (o - c[tri] for o, c in zip((ox, oy, oz), table.a))
+  u = (tx * px + ty * py + tz * pz) * inv
+  qx, qy, qz = ty * e1z - tz * e1y, tz * e1x - tx * e1z, tx * e1y - ty * e1x
+  v = (dx * qx + dy * qy + dz * qz) * inv
+  t = (e2x * qx + e2y * qy + e2z * qz) * inv
+  hit = ok & (u >= -eps) & (v >= -eps) & (u + v <= 1 + eps) & (t > 0)
   return np.where(hit, t, np.inf)
+
+
+@functools.partial(jax.jit, static_argnames=("n",))
+def _sweep_x(feet, *, n: int):
+  """One closest-point sweep along +x: every voxel takes the best of its own foot point and those
+  of the 9 voxels of the previous x slice (3 × 3 around it).  feet: (4, N, N, N), channels x, y,
+  z (voxel units) and the source triangle (carried along)."""
+  jj, kk = jnp.meshgrid(jnp.arange(n, dtype=jnp.float32), jnp.arange(n, dtype=jnp.float32),
+                        indexing="ij")
+
+  def step(prev, inp):
+    cur, i = inp
+    i = i.astype(jnp.float32)
+    bd = (cur[0] - i) ** 2 + (cur[1] - jj) ** 2 + (cur[2] - kk) ** 2
+    best = cur
+    padded = jnp.pad(prev, ((0, 0), (1, 1), (1, 1)), constant_values=jnp.inf)
+    for dj in range(3):
+      for dk in range(3):
+        cand = padded[:, dj:dj + n, dk:dk + n]
+        d = (cand[0] - i) ** 2 + (cand[1] - jj) ** 2 + (cand[2] - kk) ** 2
+        better = d < bd
+        best = jnp.where(better[None], cand, best)
+        bd = jnp.where(better, d, bd)
+    return best, best
+
+  init = jnp.full((4, n, n), jnp.inf, jnp.float32)
+  _, out = jax.lax.scan(step, init, (jnp.moveaxis(feet, 1, 0), jnp.arange(n)))
+  return jnp.moveaxis(out, 0, 1)
+
+
+def sweep_closest_points(feet: np.ndarray, *, n: int, rounds: int = 1) -> np.ndarray:
+  """Refines per-voxel closest surface points by `rounds` of six directional sweeps (vector
+  propagation in the manner of Danielsson's EDT).  feet: (4, N, N, N) float32: x, y, z of the
+  foot point in voxel units (inf = unknown) and its triangle index.  One compiled sweep serves
+  all six directions: the volume is permuted and mirrored so that each runs along +x."""
+  f = np.asarray(feet, np.float32)
+  for _ in range(rounds):
+    for axis in range(3):
+      for reverse in (False, True):
+        perm = [axis] + [a for a in range(3) if a != axis]
+        g = np.transpose(f, [0] + [1 + a for a in perm])[perm + [3]]
+        if reverse:
+          g = g[:, ::-1].copy()
+          g[0] = (n - 1) - g[0]
+        g = np.array(_sweep_x(g, n=n))
+        if reverse:
+          g = g[:, ::-1]
+          g[0] = (n - 1) - g[0]
+        inv = np.argsort(perm)
+        f = np.ascontiguousarray(np.transpose(g[list(inv) + [3]], [0] + [1 + a for a in inv]))
+  return f
+
+
+@functools.partial(jax.jit, static_argnames=("k", "n", "band"))
+def _pair_chunk(tris, lo, ids, *, k, n, band):
+  """(flat voxel index or n³, triangle id) of the pairs of a chunk within `band` voxels."""
+  off = _box_offsets(k)
+  idx = tuple(lo[:, i:i + 1] + off[None, :, i] for i in range(3))
+  ok = (ids[:, None] >= 0)
+  for x in idx:
+    ok = ok & (x >= 0) & (x < n)
+  p = tuple(x.astype(jnp.float32) for x in idx)
+  a, b, c = (tuple(tris[:, j, i:i + 1] for i in range(3)) for j in range(3))
+  q = closest_point_triangle(p, a, b, c)
+  d2 = (p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2
+  ok = ok & (d2 <= band * band)
+  flat = jnp.where(ok, (idx[0] * n + idx[1]) * n + idx[2], n ** 3)
+  return flat.reshape(-1), jnp.broadcast_to(ids[:, None], flat.shape).reshape(-1)
+
+
+def band_triangle_lists(tris_vox: np.ndarray, *, n: int, band: float, max_edge: float = 1.5,
+                        chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+  """For every voxel, the triangles within `band` voxels of its centre, as CSR
+  (offsets (n³ + 1,), triangle ids).  Used by the built-in ray caster."""
+  t = np.asarray(tris_vox, np.float64)
+  sub, ids = subdivide_to_edge(t, np.arange(len(t), dtype=np.int32), max_edge)
+  k = int(np.floor(max_edge + 2 * band)) + 1
+  lo = np.ceil(sub.min(axis=1) - band).astype(np.int32)
+  sub32 = sub.astype(np.float32)
+  keys = []
+  for s in range(0, len(sub), chunk):
+    e = min(s + chunk, len(sub))
+    tri_c = np.zeros((chunk, 3, 3), np.float32)
+    lo_c = np.zeros((chunk, 3), np.int32)
+    id_c = np.full(chunk, -1, np.int32)
+    tri_c[: e - s], lo_c[: e - s], id_c[: e - s] = sub32[s:e], lo[s:e], ids[s:e]
+    flat, tid = (np.asarray(x) for x in _pair_chunk(tri_c, lo_c, id_c, k=k, n=n,
+                                                    band=float(band)))
+    sel = flat < n ** 3
+    keys.append(flat[sel].astype(np.int64) * len(t) + tid[sel])
+  key = np.unique(np.concatenate(keys))
+  vox, tri = key // len(t), (key % len(t)).astype(np.int32)
+  offsets = np.searchsorted(vox, np.arange(n ** 3 + 1))
+  return offsets, tri

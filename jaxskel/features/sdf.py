@@ -126,47 +126,42 @@ def winding_vote(vertices: np.ndarray, faces: np.ndarray, *, grid: Grid) -> np.n
   return (total / 6.0).astype(np.float32)
 
 
-def unsigned_distance(vertices: np.ndarray, faces: np.ndarray, *, grid: Grid, band_voxels: float
+def unsigned_distance(vertices: np.ndarray, faces: np.ndarray, *, grid: Grid, band_voxels: float,
+                      sweep_rounds: int = 1
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-  """Unsigned distance in voxel units (N, N, N) float64, the band mask, the nearest face of
-  band voxels (-1 elsewhere) and a lower bound of the distance (voxel units)."""
+  """Unsigned distance in voxel units ((N, N, N) float64), the band mask, the nearest face of
+  band voxels (int32, -1 elsewhere) and a lower bound of the distance (float32, voxel units)."""
   n = grid.resolution
+  shape = (n, n, n)
   pv = grid.point_to_index(vertices)
-  f = np.asarray(faces, np.int64)
-  tris = pv[f]
+  tris = pv[np.asarray(faces, np.int64)]
   d2, tri = geometry.band_distances(tris, n=n, band=band_voxels)
   band = d2 <= band_voxels ** 2
-  if not band.any():  # cannot happen for a mesh inside the grid, but stay defined
-    raise RuntimeError("no voxel centre lies near the surface")
-  shape = (n, n, n)
-  band3 = band.reshape(shape)
-  nearest = np.where(band, tri, -1).astype(np.int32)
-  # exact closest points of the band voxels
   bidx = np.flatnonzero(band)
+  nearest = np.where(band, tri, -1).astype(np.int32).reshape(shape)
+  band3 = band.reshape(shape)
+  # exact closest points of the band voxels (float64)
   centres = np.stack(np.unravel_index(bidx, shape), 1).astype(np.float64)
-  bt = tris[tri[bidx]]
-  cp = geometry.closest_point_triangle(centres, bt[:, 0], bt[:, 1], bt[:, 2], xp=np)
-  dist = np.sqrt(np.minimum(d2, np.inf)).reshape(shape)
-  dist[band3] = np.linalg.norm(centres - cp, axis=1)  # float64 recomputation of the band
-  # closest-point propagation outside the band
+  cp = geometry.closest_points(centres, tris[tri[bidx]])
+  # closest-point propagation: nearest band voxel's foot point (EDT), refined by sweeps
   edt, inds = scipy.ndimage.distance_transform_edt(~band3, return_indices=True)
-  lookup = np.full(n ** 3, -1, np.int64)
+  lookup = np.zeros(n ** 3, np.int64)
   lookup[bidx] = np.arange(len(bidx))
+  src = lookup[np.ravel_multi_index(tuple(inds.reshape(3, -1)), shape)]
+  feet = np.empty((4, n ** 3), np.float32)
+  feet[:3] = cp[src].T
+  feet[3] = tri[bidx][src]
+  feet = geometry.sweep_closest_points(feet.reshape(4, n, n, n), n=n, rounds=sweep_rounds)
+  # each voxel outside the band: exact distance to the triangle its foot point came from
   out = np.flatnonzero(~band)
-  oc = np.stack(np.unravel_index(out, shape), 1)
-  src = np.stack([inds[a].reshape(-1)[out] for a in range(3)], 1)
-  best = np.full(len(out), np.inf)
-  for off in geometry._box_offsets(3).astype(np.int64) - 1:
-    nb = np.clip(src + off, 0, n - 1)
-    li = lookup[np.ravel_multi_index(nb.T, shape)]
-    has = li >= 0
-    dd = np.linalg.norm(oc[has] - cp[li[has]], axis=1)
-    best[has] = np.minimum(best[has], dd)
-  flat = dist.reshape(-1)
-  flat[out] = np.minimum(flat[out], best)
-  lower = np.maximum(edt - SQRT3_2, band_voxels).reshape(-1)
-  lower[bidx] = flat[bidx]
-  return dist, band3, nearest.reshape(shape), lower.reshape(shape).astype(np.float32)
+  src_tri = feet[3].reshape(-1)[out].astype(np.int64)
+  oc = np.stack(np.unravel_index(out, shape), 1).astype(np.float64)
+  dist = np.empty(n ** 3)
+  dist[out] = np.linalg.norm(oc - geometry.closest_points(oc, tris[src_tri]), axis=1)
+  dist[bidx] = np.linalg.norm(centres - cp, axis=1)
+  lower = np.maximum(edt.reshape(-1) - SQRT3_2, band_voxels)
+  lower[bidx] = dist[bidx]
+  return dist.reshape(shape), band3, nearest, lower.reshape(shape).astype(np.float32)
 
 
 def signed_distance(vertices: np.ndarray, faces: np.ndarray, *, grid: Grid,

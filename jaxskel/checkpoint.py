@@ -1,0 +1,158 @@
+"""Checkpoints (the only module that imports orbax).
+
+`Checkpointer` wraps an orbax `CheckpointManager` over ``WORKDIR/checkpoints/<step>/`` holding
+two items: ``state`` (the train-state pytree: params, batch statistics, optimizer state, step)
+and ``meta`` (JSON: the config, the data iterator's state, metrics, anything else).  It keeps the
+last ``keep`` checkpoints and the best one by validation loss.  Saving is synchronous and atomic
+(orbax writes to a temporary directory and renames it), so a process killed at any moment leaves
+either a complete checkpoint or none; `restore` skips a checkpoint that fails to load (corrupt
+files) with a message and falls back to the previous one, never loading it half.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+from typing import Any, Callable
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+from orbax.checkpoint import checkpoint_managers as policies
+
+VAL_METRIC = "val_loss"
+
+
+class Checkpointer:
+  """Save/restore train states under ``directory`` (see the module docstring)."""
+
+  def __init__(self, directory: str | os.PathLike, *, keep: int = 3, keep_best: bool = True,
+               log: Callable[[str], None] | None = None):
+    self.directory = os.path.abspath(os.fspath(directory))
+    self.log = log or (lambda msg: print(msg, file=sys.stderr))
+    preserve = [policies.LatestN(n=keep)]
+    if keep_best:
+      preserve.append(policies.BestN(get_metric_fn=lambda m: -float(m[VAL_METRIC]), n=1,
+                                     keep_checkpoints_without_metrics=False))
+    options = ocp.CheckpointManagerOptions(
+        enable_async_checkpointing=False, create=True, cleanup_tmp_directories=True,
+        best_fn=(lambda m: float(m[VAL_METRIC])) if keep_best else None, best_mode="min",
+        preservation_policy=policies.AnyPreservationPolicy(preserve))
+    self.manager = ocp.CheckpointManager(self.directory, options=options,
+                                         item_names=("state", "meta"))
+
+  def steps(self) -> list[int]:
+    return sorted(self.manager.all_steps())
+
+  def latest_step(self) -> int | None:
+    steps = self.steps()
+    return steps[-1] if steps else None
+
+  def best_step(self) -> int | None:
+    """The kept step with the lowest validation loss (None when no save had one)."""
+    best = None
+    for s in self.steps():
+      try:
+        m = self.manager.metrics(s)
+      except Exception:
+        m = None
+      if m and VAL_METRIC in m and (best is None or float(m[VAL_METRIC]) < best[0]):
+        best = (float(m[VAL_METRIC]), s)
+    return None if best is None else best[1]
+
+  def save(self, step: int, state: Any, *, meta: dict, metrics: dict | None = None,
+           force: bool = True) -> None:
+    """Saves `state` (a pytree of arrays) and `meta` (JSON-able) as checkpoint `step`."""
+    metrics = {k: float(v) for k, v in (metrics or {}).items()}
+    if metrics and not all(np.isfinite(list(metrics.values()))):
+      raise ValueError(f"refusing to save non-finite metrics {metrics}")
+    self.manager.save(int(step), args=ocp.args.Composite(
+        state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(_jsonable(meta))),
+        metrics=metrics or None, force=force)
+    self.manager.wait_until_finished()
+
+  def restore(self, abstract_state: Any, step: int | None = None) -> tuple[Any, dict, int] | None:
+    """Restores the newest loadable checkpoint (or exactly `step`).
+
+    `abstract_state` is a pytree of `jax.ShapeDtypeStruct` (e.g. from `jax.eval_shape`) or of
+    arrays giving the structure.  Returns (state, meta, step), or None when there is none.
+    """
+    candidates = [step] if step is not None else list(reversed(self.steps()))
+    abstract = jax.tree_util.tree_map(
+        lambda x: x if isinstance(x, jax.ShapeDtypeStruct) else jax.ShapeDtypeStruct(
+            np.shape(x), np.asarray(x).dtype if not hasattr(x, "dtype") else x.dtype),
+        abstract_state)
+    for s in candidates:
+      try:
+        restored = self.manager.restore(s, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
+        state, meta = restored["state"], restored["meta"]
+        _check_finite(state)
+        return state, dict(meta or {}), int(s)
+      except Exception as e:  # corrupt or incompatible: never load it half
+        first = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
+        self.log(f"jaxskel: skipping checkpoint {s} in {self.directory}: cannot load it ({first})")
+        if step is not None:
+          return None
+    return None
+
+  def restore_meta(self, step: int | None = None) -> dict | None:
+    s = self.latest_step() if step is None else step
+    if s is None:
+      return None
+    try:
+      return dict(self.manager.restore(s, args=ocp.args.Composite(
+          meta=ocp.args.JsonRestore()))["meta"] or {})
+    except Exception:
+      return None
+
+  def close(self) -> None:
+    self.manager.close()
+
+  def __enter__(self):
+    return self
+
+  def __exit__(self, *exc):
+    self.close()
+
+
+def _check_finite(tree) -> None:
+  for leaf in jax.tree_util.tree_leaves(tree):
+    a = np.asarray(leaf)
+    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+      raise ValueError("checkpoint holds NaN or infinite values")
+
+
+def _jsonable(obj):
+  if isinstance(obj, dict):
+    return {str(k): _jsonable(v) for k, v in obj.items()}
+  if isinstance(obj, (list, tuple)):
+    return [_jsonable(v) for v in obj]
+  if isinstance(obj, (np.integer,)):
+    return int(obj)
+  if isinstance(obj, (np.floating,)):
+    return float(obj)
+  if isinstance(obj, np.ndarray):
+    return obj.tolist()
+  if isinstance(obj, bytes):
+    return obj.decode("latin-1")
+  return obj
+
+
+def save_params(directory: str | os.PathLike, tree: Any) -> None:
+  """Writes a standalone parameter pytree (the shipped model) with orbax, atomically."""
+  directory = os.path.abspath(os.fspath(directory))
+  tmp = directory + ".partial"
+  if os.path.exists(tmp):
+    shutil.rmtree(tmp)
+  with ocp.StandardCheckpointer() as ckptr:
+    ckptr.save(tmp, tree)
+  if os.path.exists(directory):
+    shutil.rmtree(directory)
+  os.replace(tmp, directory)
+
+
+def load_params(directory: str | os.PathLike, abstract: Any | None = None) -> Any:
+  with ocp.StandardCheckpointer() as ckptr:
+    return ckptr.restore(os.path.abspath(os.fspath(directory)), abstract)

@@ -1,0 +1,236 @@
+"""Experiment configs: frozen dataclasses loaded from Python files, with dotted overrides.
+
+A config file (``experiments/configs/NAME.py``) defines ``get_config(arg: str | None)`` returning
+a frozen dataclass tree (usually `jaxskel.train.ExperimentConfig`); ``FILE:ARG`` passes ``ARG``
+(e.g. ``cpu.py:runlocal``).  Sweeps are generators beside it: ``def sweep_NAME(): yield
+{"optim.lr": 3e-4, ...}`` (or ``SWEEPS = {"name": fn}``).
+
+Overrides are ``--cfg.a.b=VALUE`` (or ``a.b=VALUE``).  VALUE is parsed as a Python literal when it
+is one (``3e-4``, ``True``, ``(16, 24, 36)``, ``'adam'``) and kept as a string otherwise; it must
+fit the field's declared type.  An unknown key is refused with the list of valid keys.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import importlib.util
+import os
+import types
+import typing
+from typing import Any, Iterable, Iterator
+
+from jaxskel.errors import JaxskelError
+
+
+class ConfigError(JaxskelError):
+  pass
+
+
+def load_module(path: str) -> types.ModuleType:
+  if not os.path.isfile(path):
+    raise ConfigError(f"config file {path!r} not found")
+  name = "jaxskel_config_" + os.path.splitext(os.path.basename(path))[0]
+  spec = importlib.util.spec_from_file_location(name, path)
+  module = importlib.util.module_from_spec(spec)
+  try:
+    spec.loader.exec_module(module)
+  except Exception as e:  # a broken config file is a user error: one line
+    raise ConfigError(f"{path}: cannot load the config: {type(e).__name__}: {e}") from None
+  return module
+
+
+def split_spec(spec: str) -> tuple[str, str | None]:
+  """'path/to/cfg.py:arg' → ('path/to/cfg.py', 'arg')."""
+  if ":" in spec and not os.path.isfile(spec):
+    path, arg = spec.rsplit(":", 1)
+    return path, arg or None
+  return spec, None
+
+
+def load_config(spec: str, overrides: Iterable[str] = ()) -> Any:
+  path, arg = split_spec(spec)
+  module = load_module(path)
+  if not hasattr(module, "get_config"):
+    raise ConfigError(f"{path}: defines no get_config(arg)")
+  try:
+    cfg = module.get_config(arg)
+  except (ValueError, KeyError) as e:
+    raise ConfigError(f"{path}: get_config({arg!r}) failed: {e}") from None
+  return apply_overrides(cfg, overrides)
+
+
+def load_sweep(spec: str) -> tuple[str, str | None, list[dict]]:
+  """'cfg.py:SWEEP' or 'cfg.py:SWEEP@ARG' → (config path, config arg, list of override dicts).
+
+  A sweep is a generator function ``sweep_SWEEP(arg)`` (or ``sweep_SWEEP()``) yielding dicts of
+  dotted keys, or a dict ``SWEEPS`` mapping names to such functions.  The config arg defaults to
+  the sweep's ``CONFIG_ARG`` attribute when it has one.
+  """
+  path, rest = split_spec(spec)
+  if rest is None:
+    raise ConfigError(f"sweep spec {spec!r}: expected FILE:SWEEP")
+  name, _, arg = rest.partition("@")
+  module = load_module(path)
+  fn = getattr(module, f"sweep_{name}", None) or getattr(module, "SWEEPS", {}).get(name)
+  if fn is None:
+    names = sorted([n[6:] for n in dir(module) if n.startswith("sweep_")] +
+                   list(getattr(module, "SWEEPS", {})))
+    raise ConfigError(f"{path}: no sweep {name!r}; sweeps defined: {', '.join(names) or 'none'}")
+  try:
+    points = list(fn(arg or None) if fn.__code__.co_argcount else fn())
+  except TypeError:
+    points = list(fn())
+  config_arg = arg or getattr(fn, "CONFIG_ARG", None) or getattr(module, "SWEEP_CONFIG_ARG",
+                                                                 None)
+  return path, config_arg, points
+
+
+def flatten(cfg: Any, prefix: str = "") -> dict[str, Any]:
+  """Dotted key → value for every leaf field of a dataclass tree."""
+  out = {}
+  for f in dataclasses.fields(cfg):
+    value = getattr(cfg, f.name)
+    key = f"{prefix}{f.name}"
+    if dataclasses.is_dataclass(value):
+      out.update(flatten(value, key + "."))
+    else:
+      out[key] = value
+  return out
+
+
+def to_dict(cfg: Any) -> dict:
+  return dataclasses.asdict(cfg)
+
+
+def from_dict(cls, data: dict):
+  """Rebuilds a dataclass tree from `to_dict` output (tuples restored from lists)."""
+  hints = typing.get_type_hints(cls)
+  kwargs = {}
+  for f in dataclasses.fields(cls):
+    if f.name not in data:
+      continue
+    value, hint = data[f.name], hints[f.name]
+    if dataclasses.is_dataclass(hint):
+      value = from_dict(hint, value)
+    else:
+      value = _coerce(value, hint, f.name)
+    kwargs[f.name] = value
+  return cls(**kwargs)
+
+
+def _parse_value(text: str) -> Any:
+  try:
+    return ast.literal_eval(text)
+  except (ValueError, SyntaxError):
+    return text
+
+
+def _coerce(value: Any, hint: Any, key: str) -> Any:
+  """Checks/converts an override value against a field's type annotation."""
+  origin = typing.get_origin(hint)
+  args = typing.get_args(hint)
+  if hint is Any:
+    return value
+  if origin in (typing.Union, types.UnionType):
+    if value is None and type(None) in args:
+      return None
+    for a in args:
+      if a is type(None):
+        continue
+      try:
+        return _coerce(value, a, key)
+      except ConfigError:
+        continue
+    raise ConfigError(f"--cfg.{key}={value!r}: expected {_type_name(hint)}")
+  if origin is tuple or hint is tuple:
+    if isinstance(value, (int, float, str)) and not isinstance(value, bool) and args and (
+        len(args) == 2 and args[1] is Ellipsis):
+      value = (value,)
+    if not isinstance(value, (tuple, list)):
+      raise ConfigError(f"--cfg.{key}={value!r}: expected a tuple ({_type_name(hint)})")
+    if args and not (len(args) == 2 and args[1] is Ellipsis):
+      if len(args) != len(value):
+        raise ConfigError(f"--cfg.{key}={value!r}: expected {len(args)} values")
+      return tuple(_coerce(v, a, key) for v, a in zip(value, args))
+    inner = args[0] if args else Any
+    return tuple(_coerce(v, inner, key) for v in value)
+  if origin is typing.Literal:
+    if value not in args:
+      raise ConfigError(f"--cfg.{key}={value!r}: expected one of {args}")
+    return value
+  if hint is bool:
+    if isinstance(value, bool):
+      return value
+    raise ConfigError(f"--cfg.{key}={value!r}: expected True or False")
+  if hint is int:
+    if isinstance(value, int) and not isinstance(value, bool):
+      return value
+    if isinstance(value, float) and value.is_integer():
+      return int(value)
+    raise ConfigError(f"--cfg.{key}={value!r}: expected an integer")
+  if hint is float:
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+      return float(value)
+    raise ConfigError(f"--cfg.{key}={value!r}: expected a number")
+  if hint is str:
+    if isinstance(value, str):
+      return value
+    return str(value)
+  return value
+
+
+def _type_name(hint) -> str:
+  return getattr(hint, "__name__", None) or str(hint).replace("typing.", "")
+
+
+def apply_overrides(cfg: Any, overrides: Iterable[str] | dict) -> Any:
+  """Returns `cfg` with dotted overrides applied (strings 'a.b=v' / '--cfg.a.b=v', or a dict)."""
+  items = list(overrides.items()) if isinstance(overrides, dict) else [
+      _split_override(o) for o in overrides]
+  root = cfg
+  for key, value in items:
+    try:
+      cfg = _replace(cfg, key, value, key)
+    except _UnknownKey as e:
+      raise ConfigError(f"{e}; valid keys: {', '.join(sorted(valid_keys(root)))}") from None
+  return cfg
+
+
+class _UnknownKey(ConfigError):
+  pass
+
+
+def _split_override(text: str) -> tuple[str, Any]:
+  t = text[2:] if text.startswith("--") else text
+  t = t[4:] if t.startswith("cfg.") else t
+  if "=" not in t:
+    raise ConfigError(f"override {text!r}: expected --cfg.KEY=VALUE")
+  key, raw = t.split("=", 1)
+  return key.strip(), _parse_value(raw.strip())
+
+
+def _replace(node: Any, key: str, value: Any, full: str) -> Any:
+  head, _, rest = key.partition(".")
+  fields = {f.name: f for f in dataclasses.fields(node)}
+  if head not in fields:
+    raise _UnknownKey(f"unknown config key {full!r}")
+  current = getattr(node, head)
+  if rest:
+    if not dataclasses.is_dataclass(current):
+      raise _UnknownKey(f"unknown config key {full!r}: {head!r} is a value, not a section")
+    return dataclasses.replace(node, **{head: _replace(current, rest, value, full)})
+  if dataclasses.is_dataclass(current):
+    raise ConfigError(f"config key {full!r} is a section; set one of its fields, e.g. "
+                      f"{full}.{dataclasses.fields(current)[0].name}")
+  hint = typing.get_type_hints(type(node))[head]
+  try:
+    return dataclasses.replace(node, **{head: _coerce(value, hint, full)})
+  except ValueError as e:  # a dataclass's own __post_init__ check
+    raise ConfigError(f"--cfg.{full}={value!r}: {e}") from None
+
+
+def valid_keys(cfg: Any) -> list[str]:
+  return list(flatten(cfg))
+
+
