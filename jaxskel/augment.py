@@ -1,0 +1,266 @@
+"""Training-set augmentation (the paper's two kinds): anisotropic scaling and random joint
+rotations applied to the mesh by linear blend skinning, with bilateral pairs rotated alike.
+
+Pure functions of arrays and a `numpy.random.Generator` (host-side: augmentation changes the
+mesh, so the features are recomputed for every variant when a dataset is built).  `variants`
+makes up to ``cfg.num_variants`` per character, deterministic per (seed, index), and rejects
+poses with severe self-penetration by the test in `self_penetration`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxskel.io.meshes import Mesh
+from jaxskel.io.rig import Rig, Skeleton
+
+
+@dataclasses.dataclass(frozen=True)
+class AugmentConfig:
+  """scale_range: per-axis scale factors U(low, high) (the paper: 0.5–1.5).
+  angle_range: joint rotation angles in degrees (the paper: 30–50).
+  joint_fraction: probability that a non-root joint is rotated in a pose variant.
+  num_variants: variants per training character (the paper: up to 5).
+  max_penetration: reject a pose when the fraction of surface samples that end up inside another
+    part grows by more than this over the rest pose (see `self_penetration`).
+  samples: surface samples for the penetration test.  max_tries: attempts per pose variant.
+  mirror_tolerance: two joints are a bilateral pair when one's reflection across the symmetry
+    plane x = 0 lands within this fraction of the skeleton's extent of the other (names with
+    .L/.R, _l/_r, Left/Right are paired first).
+  """
+
+  scale_range: tuple[float, float] = (0.5, 1.5)
+  angle_range: tuple[float, float] = (30.0, 50.0)
+  joint_fraction: float = 0.3
+  num_variants: int = 5
+  max_penetration: float = 0.02
+  samples: int = 1000
+  max_tries: int = 8
+  mirror_tolerance: float = 0.02
+
+
+# ------------------------------------------------------------------------------------ scaling
+
+
+def anisotropic_scale(mesh: Mesh, skeleton: Skeleton, factors: np.ndarray
+                      ) -> tuple[Mesh, Skeleton]:
+  """Scales x, y, z by `factors` about the origin (callers normalise afterwards)."""
+  f = np.asarray(factors, np.float64).reshape(3)
+  return (Mesh(mesh.vertices * f, mesh.faces),
+          dataclasses.replace(skeleton, joints=skeleton.joints * f))
+
+
+# ------------------------------------------------------------------------------ bilateral pairs
+
+_SIDE = [(re.compile(p), r) for p, r in [
+    (r"\.L$", ".R"), (r"\.R$", ".L"), (r"\.l$", ".r"), (r"\.r$", ".l"),
+    (r"_L$", "_R"), (r"_R$", "_L"), (r"_l$", "_r"), (r"_r$", "_l"),
+    (r"Left", "Right"), (r"Right", "Left"), (r"left", "right"), (r"right", "left"),
+    (r"^L_", "R_"), (r"^R_", "L_"), (r"^l_", "r_"), (r"^r_", "l_")]]
+
+
+def mirror_pairs(skeleton: Skeleton, *, tolerance: float = 0.02) -> np.ndarray:
+  """mirror[j] = the joint that is j's bilateral partner (j itself on the midline, -1 if none).
+
+  Names first (``hand.L`` ↔ ``hand.R``), then geometry: the reflection of j across x = 0 lies
+  within ``tolerance`` × the skeleton's extent of its partner.
+  """
+  names = skeleton.names
+  index = {n: i for i, n in enumerate(names)}
+  mirror = np.full(skeleton.num_joints, -1, np.int64)
+  for j, n in enumerate(names):
+    for pattern, repl in _SIDE:
+      if pattern.search(n):
+        other = pattern.sub(repl, n, count=1)
+        if other in index:
+          mirror[j] = index[other]
+          break
+  p = skeleton.joints
+  extent = float(np.max(p.max(0) - p.min(0))) or 1.0
+  reflected = p * [-1.0, 1.0, 1.0]
+  d = np.linalg.norm(reflected[:, None] - p[None], axis=-1)
+  for j in np.flatnonzero(mirror < 0):
+    k = int(np.argmin(d[j]))
+    if d[j, k] <= tolerance * extent and (mirror[k] < 0 or mirror[k] == j):
+      mirror[j], mirror[k] = k, j
+  return mirror
+
+
+# ------------------------------------------------------------------------------------ posing
+
+
+def rotation_matrix(axis: np.ndarray, degrees: float) -> np.ndarray:
+  a = np.asarray(axis, np.float64)
+  a = a / np.linalg.norm(a)
+  t = np.deg2rad(degrees)
+  k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+  return np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
+
+
+def forward_kinematics(skeleton: Skeleton, local_rotations: np.ndarray) -> np.ndarray:
+  """World transforms (J, 4, 4), rest → posed, for per-joint rotations about each joint.
+
+  Joint j's transform moves the bones that start at j (the glTF convention): G_j =
+  G_parent(j) · T(p_j) · R_j · T(-p_j).
+  """
+  p = skeleton.joints
+  g = np.zeros((skeleton.num_joints, 4, 4))
+  for j in skeleton.depth_first_order():
+    local = np.eye(4)
+    local[:3, :3] = local_rotations[j]
+    local[:3, 3] = p[j] - local_rotations[j] @ p[j]
+    parent = skeleton.parents[j]
+    g[j] = local if parent < 0 else g[parent] @ local
+  return g
+
+
+def linear_blend_skinning(vertices: np.ndarray, weights: np.ndarray, transforms: np.ndarray
+                          ) -> np.ndarray:
+  """v' = Σ_k w_k G_k v."""
+  blended = np.einsum("nk,kij->nij", weights, transforms[:, :3, :])  # (N, 3, 4)
+  return np.einsum("nij,nj->ni", blended[:, :, :3], vertices) + blended[:, :, 3]
+
+
+def pose(mesh: Mesh, rig: Rig, rotations: np.ndarray) -> tuple[Mesh, Skeleton]:
+  """Applies per-joint local rotations (J, 3, 3) by LBS; returns the posed mesh and skeleton."""
+  sk = rig.skeleton
+  g = forward_kinematics(sk, rotations)
+  vertices = linear_blend_skinning(mesh.vertices, rig.weights, g)
+  heads = np.einsum("jab,jb->ja", g[np.maximum(sk.parents, 0), :3, :3], sk.joints) + g[
+      np.maximum(sk.parents, 0), :3, 3]
+  joints = np.where((sk.parents >= 0)[:, None], heads, sk.joints)
+  return Mesh(vertices, mesh.faces), dataclasses.replace(sk, joints=joints)
+
+
+def random_rotations(skeleton: Skeleton, rng: np.random.Generator, *, cfg: AugmentConfig,
+                     mirror: np.ndarray | None = None) -> np.ndarray:
+  """Random local rotations: each non-root joint with probability ``joint_fraction`` turns by
+  U(angle_range) degrees about a random axis; its bilateral partner gets the mirrored rotation
+  (S R S with S the reflection x → -x)."""
+  mirror = mirror_pairs(skeleton, tolerance=cfg.mirror_tolerance) if mirror is None else mirror
+  rots = np.broadcast_to(np.eye(3), (skeleton.num_joints, 3, 3)).copy()
+  done = np.zeros(skeleton.num_joints, bool)
+  s = np.diag([-1.0, 1.0, 1.0])
+  for j in range(skeleton.num_joints):
+    if done[j] or skeleton.parents[j] < 0:
+      continue
+    done[j] = True
+    if rng.uniform() >= cfg.joint_fraction:
+      if mirror[j] >= 0:
+        done[mirror[j]] = True
+      continue
+    axis = rng.normal(size=3)
+    r = rotation_matrix(axis, rng.uniform(*cfg.angle_range))
+    rots[j] = r
+    k = mirror[j]
+    if k >= 0 and k != j:
+      rots[k] = s @ r @ s
+      done[k] = True
+  return rots
+
+
+# ------------------------------------------------------------------------- self-penetration
+
+
+def winding_numbers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                    chunk: int = 256) -> np.ndarray:
+  """Generalised winding number of each point (Jacobson et al. 2013; the solid angle of each
+  triangle by van Oosterom–Strackee, summed over the mesh, over 4π).  Exact, O(points × faces),
+  jit-compiled so that no (points × faces) temporaries are materialised."""
+  tri = jnp.asarray(vertices[faces], jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+  pts = np.asarray(points, np.float64)
+  n = len(pts)
+  padded = np.zeros((-(-n // chunk) * chunk, 3))
+  padded[:n] = pts
+  out = _winding_chunks(jnp.asarray(padded.reshape(-1, chunk, 3), tri.dtype), tri)
+  return np.asarray(out).reshape(-1)[:n].astype(np.float64)
+
+
+@jax.jit
+def _winding_chunks(chunks, tri):
+
+  def one(p):
+    a, b, c = tri[:, 0] - p, tri[:, 1] - p, tri[:, 2] - p
+    la, lb, lc = (jnp.linalg.norm(x, axis=-1) for x in (a, b, c))
+    det = jnp.sum(a * jnp.cross(b, c), -1)
+    den = (la * lb * lc + jnp.sum(a * b, -1) * lc + jnp.sum(b * c, -1) * la +
+           jnp.sum(c * a, -1) * lb)
+    return jnp.sum(jnp.arctan2(det, den)) / (2 * jnp.pi)
+
+  return jax.lax.map(jax.vmap(one), chunks)
+
+
+def self_penetration(mesh: Mesh, rng: np.random.Generator, *, samples: int = 2000,
+                     offset: float = 1e-3) -> float:
+  """The fraction of surface samples that lie inside another part of the shape.
+
+  Points are sampled uniformly on the surface (area-weighted) and moved inward by ``offset`` ×
+  the bounding-box diagonal along the face normal.  On a shape without interpenetration every
+  such point has winding number ≈ 1; where one part has pushed into another it is ≈ 2 or more.
+  Returns the fraction with winding number > 1.5.  Overlapping components of a game asset score
+  > 0 even at rest, so `variants` compares a pose with the rest pose.
+  """
+  v, f = mesh.vertices, mesh.faces
+  tri = v[f]
+  n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+  area = np.linalg.norm(n, axis=1)
+  keep = area > 0
+  face = rng.choice(np.flatnonzero(keep), size=samples, p=area[keep] / area[keep].sum())
+  r1, r2 = rng.uniform(size=(2, samples))
+  s = np.sqrt(r1)
+  bary = np.stack([1 - s, s * (1 - r2), s * r2], 1)
+  pts = np.einsum("pk,pki->pi", bary, tri[face])
+  diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+  pts -= offset * diag * n[face] / area[face, None]
+  return float(np.mean(winding_numbers(pts, v, f) > 1.5))
+
+
+# ------------------------------------------------------------------------------------ variants
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+  mesh: Mesh
+  skeleton: Skeleton
+  kind: str  # "scale" or "pose"
+  params: dict
+
+
+def variants(mesh: Mesh, rig: Rig, *, seed: int, index: int, cfg: AugmentConfig = AugmentConfig()
+             ) -> list[Variant]:
+  """Up to ``cfg.num_variants`` augmented copies of one character, alternating pose and scale
+  variants, deterministic per (seed, index).  Pose variants whose self-penetration grows by more
+  than ``cfg.max_penetration`` over the rest pose are re-drawn up to ``max_tries`` times, then
+  dropped (so fewer variants may come back)."""
+  if rig.weights is None:
+    raise ValueError("pose augmentation needs skin weights")
+  rng = np.random.default_rng([seed, index, 0x5EED])
+  mirror = mirror_pairs(rig.skeleton, tolerance=cfg.mirror_tolerance)
+  rest = None
+  out: list[Variant] = []
+  for k in range(cfg.num_variants):
+    if k % 2 == 1:
+      factors = rng.uniform(*cfg.scale_range, size=3)
+      m, s = anisotropic_scale(mesh, rig.skeleton, factors)
+      out.append(Variant(m, s, "scale", {"factors": factors.tolist()}))
+      continue
+    for attempt in range(cfg.max_tries):
+      rots = random_rotations(rig.skeleton, rng, cfg=cfg, mirror=mirror)
+      m, s = pose(mesh, rig, rots)
+      if rest is None:
+        rest = self_penetration(mesh, np.random.default_rng([seed, index, 1]),
+                                samples=cfg.samples)
+      pen = self_penetration(m, np.random.default_rng([seed, index, 2, k, attempt]),
+                             samples=cfg.samples)
+      if pen - rest <= cfg.max_penetration:
+        rotated = [int(j) for j in np.flatnonzero(np.abs(rots - np.eye(3)).sum((1, 2)) > 1e-9)]
+        out.append(Variant(m, s, "pose", {"rotated_joints": rotated, "penetration": pen,
+                                          "rest_penetration": rest, "attempt": attempt}))
+        break
+  return out
