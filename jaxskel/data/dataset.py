@@ -1,0 +1,568 @@
+"""Dataset building (characters → features + skeleton records in ArrayRecord shards) and the
+grain data source that reads them with random access.
+
+Layout of a dataset directory::
+
+    manifest.json                 format, resolution, feature config, counts, splits, shards
+    items/NAME.json               one per finished character (the resume marker, written last)
+    items/NAME.vK.npz             its variants (K = 0 is the original)
+    skipped.jsonl                 characters that could not be used, with the reason
+    shards/SPLIT-IIIII.array_record   packed records, read by `SkeletonSource`
+    index/SPLIT.jsonl             one line per record: name, variant, category, source, ...
+
+A record (one variant of one character) is an ``.npz`` byte string: ``channels`` (5, N, N, N)
+float16, ``mask`` (N, N, N) bool, ``joints`` (J, 3) float32 in voxel coordinates, ``parents``
+(J,) int32, ``mirror`` (J,) int32 (bilateral partner, `jaxskel.augment.mirror_pairs`),
+``granularity`` () float32, plus the voxel→normalised grid and the input transform.
+
+Splits are 80/10/10 by character *identity* (a MakeHuman body shared by several rigs, a
+character and all its augmented variants), deterministic in the seed; only training characters
+are augmented.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import hashlib
+import io
+import json
+import multiprocessing
+import os
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+import numpy as np
+
+from jaxskel.errors import InputError, JaxskelError
+from jaxskel.io import atomic
+from jaxskel.progress import Progress
+
+FORMAT = "jaxskel-dataset/1"
+SPLITS = ("train", "val", "test")
+SOURCES = ("procedural", "makehuman", "rignet", "gltf", "folder")
+
+
+@dataclasses.dataclass(frozen=True)
+class BuildConfig:
+  """resolution: feature grid N.  seed: split and augmentation seed.
+  split_fractions: train/val/test fractions by identity.  augment: variants per training
+  character (0 = none; the paper made up to 5).  granularity_percentile: the paper's 5th
+  percentile of the shape diameter near the bones.  shard_bytes: target shard size.
+  max_joints: characters with more joints are skipped (the training batch pads to this)."""
+
+  resolution: int = 88
+  seed: int = 0
+  split_fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)
+  augment: int = 5
+  granularity_percentile: float = 5.0
+  shard_bytes: int = 256 << 20
+  max_joints: int = 192
+
+
+@dataclasses.dataclass(frozen=True)
+class Item:
+  """A character to process: name, identity (split key), category, source and a loader."""
+
+  name: str
+  identity: str
+  category: str
+  source: str
+  load: Callable[[], tuple]  # → (Mesh, Rig) or (Mesh, Rig, {"category": ...})
+  meta: dict = dataclasses.field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------------- sources
+
+
+def _folder_item(obj: Path, source: str) -> Item | None:
+  from jaxskel.io import meshes, rig
+
+  rig_path = obj.with_name(obj.stem + "_rig.txt")
+  meta_path = obj.with_suffix(".json")
+  meta = {}
+  if meta_path.exists():
+    try:
+      meta = json.loads(meta_path.read_text())
+    except (OSError, json.JSONDecodeError):
+      meta = {}
+  name = obj.stem
+
+  def load():
+    if not rig_path.exists():
+      raise InputError(obj, f"no rig file {rig_path.name} beside it (unrigged)")
+    mesh = meshes.load_mesh(obj, cfg=meshes.LoadConfig(weld=False, drop_degenerate=False))
+    r = rig.read_rig_info(rig_path, num_vertices=len(mesh.vertices))
+    return mesh, r
+
+  identity = str(meta.get("identity") or (f"makehuman_body_{meta['seed']}" if meta.get(
+      "source") == "makehuman" and "seed" in meta else name))
+  return Item(name, identity, str(meta.get("category", "unknown")), str(meta.get("source", source)),
+              load, meta)
+
+
+def folder_items(directory: str | os.PathLike, source: str = "folder") -> list[Item]:
+  """Every NAME.obj in a folder (with NAME_rig.txt and optionally NAME.json)."""
+  d = Path(directory)
+  if not d.is_dir():
+    raise InputError(d, "not a directory")
+  return [it for it in (_folder_item(p, source) for p in sorted(d.glob("*.obj"))) if it]
+
+
+def rignet_items(directory: str | os.PathLike) -> list[Item]:
+  """RigNet's ModelsResource-RigNetv1 layout: obj/ID.obj, rig_info/ID.txt and split lists
+  (train_final.txt, val_final.txt, test_final.txt); the split lists, when present, are kept
+  as the identities' split (meta['split'])."""
+  from jaxskel.io import meshes, rig
+
+  d = Path(directory)
+  if not (d / "obj").is_dir() or not (d / "rig_info").is_dir():
+    raise InputError(d, "not a RigNet dataset folder (expected obj/ and rig_info/)")
+  split_of = {}
+  for split, fname in (("train", "train_final.txt"), ("val", "val_final.txt"),
+                       ("test", "test_final.txt")):
+    f = d / fname
+    if f.exists():
+      for line in f.read_text().split():
+        split_of[line.strip()] = split
+  out = []
+  for obj in sorted((d / "obj").glob("*.obj")):
+    rig_path = d / "rig_info" / f"{obj.stem}.txt"
+
+    def load(obj=obj, rig_path=rig_path):
+      if not rig_path.exists():
+        raise InputError(obj, "no rig_info file (unrigged)")
+      mesh = meshes.load_mesh(obj, cfg=meshes.LoadConfig(weld=False, drop_degenerate=False))
+      return mesh, rig.read_rig_info(rig_path, num_vertices=len(mesh.vertices))
+
+    meta = {"split": split_of[obj.stem]} if obj.stem in split_of else {}
+    out.append(Item(f"rignet_{obj.stem}", f"rignet_{obj.stem}", "rignet", "rignet", load, meta))
+  return out
+
+
+def gltf_items(directory: str | os.PathLike) -> list[Item]:
+  from jaxskel.io import gltf
+
+  d = Path(directory)
+  if not d.is_dir():
+    raise InputError(d, "not a directory")
+  out = []
+  for p in sorted(list(d.glob("*.glb")) + list(d.glob("*.gltf"))):
+
+    def load(p=p):
+      mesh, r, _ = gltf.import_rig(p, clean=True)
+      return mesh, r
+
+    out.append(Item(p.stem, p.stem, "gltf", "gltf", load))
+  return out
+
+
+def procedural_items(n: int, seed: int, category: str | None = None) -> list[Item]:
+  from jaxskel.data import procedural
+
+  out = []
+  for i in range(n):
+    s = procedural_seed(seed, i)
+
+    def load(s=s):
+      ch = procedural.generate(s, category=category)
+      return ch.mesh, ch.rig, {"category": ch.category}
+
+    out.append(Item(f"procedural_{i:06d}", f"procedural_{s}", category or "procedural",
+                    "procedural", load, {"seed": s}))
+  return out
+
+
+def procedural_seed(seed: int, i: int) -> int:
+  return int(np.random.default_rng([seed, i]).integers(0, 2**31 - 1))
+
+
+def makehuman_items(n: int, seed: int, rig: str | None = None) -> list[Item]:
+  from jaxskel.data import makehuman
+
+  rigs = [rig] if rig else list(makehuman.RIGS)
+  out = []
+  for i in range(n):
+    body = seed + i
+    for r in rigs:
+
+      def load(body=body, r=r):
+        ch = makehuman.generate(body, rig=r)
+        return ch.mesh, ch.rig
+
+      out.append(Item(makehuman.character_name(r, body), f"makehuman_body_{body}", "humanoid",
+                      "makehuman", load, {"seed": body, "rig": r}))
+  return out
+
+
+# ----------------------------------------------------------------------------------- splitting
+
+
+def split_of(identity: str, *, seed: int, fractions=(0.8, 0.1, 0.1)) -> str:
+  """Deterministic split by identity: a hash of (seed, identity) → [0, 1) → train/val/test."""
+  h = hashlib.sha256(f"{seed}:{identity}".encode()).digest()
+  u = int.from_bytes(h[:8], "little") / 2**64
+  edges = np.cumsum(fractions) / np.sum(fractions)
+  return SPLITS[int(np.searchsorted(edges, u, side="right"))] if u < edges[-1] else SPLITS[-1]
+
+
+# ------------------------------------------------------------------------------------- records
+
+
+def granularity(volume, skeleton, *, percentile: float = 5.0, samples_per_bone: int = 16
+                ) -> float:
+  """The paper's training-time granularity: the given percentile of the local shape diameter at
+  the surface points nearest to the bones.  Bones are sampled densely; for each sample the
+  nearest surface voxel (one that records a shape diameter) gives its diameter."""
+  from scipy.spatial import cKDTree
+
+  surf = np.argwhere(volume.surface & (volume.lsd > 0))
+  if len(surf) == 0:
+    return 0.0
+  p = skeleton.joints
+  bones = skeleton.bones
+  t = np.linspace(0, 1, samples_per_bone)[:, None, None]
+  pts = (p[bones[:, 0]][None] * (1 - t) + p[bones[:, 1]][None] * t).reshape(-1, 3) if len(
+      bones) else p
+  idx = volume.input_to_index(pts)
+  _, nearest = cKDTree(surf).query(idx)
+  values = volume.lsd[tuple(surf[nearest].T)]
+  return float(np.percentile(values, percentile))
+
+
+def encode_record(volume, skeleton, *, mirror: np.ndarray, granularity_value: float) -> bytes:
+  buf = io.BytesIO()
+  np.savez(buf, channels=volume.channels.astype(np.float16), mask=volume.mask,
+           joints=volume.input_to_index(skeleton.joints).astype(np.float32),
+           parents=skeleton.parents.astype(np.int32), mirror=np.asarray(mirror, np.int32),
+           granularity=np.float32(granularity_value), origin=volume.origin,
+           voxel_size=np.float64(volume.voxel_size), scale=np.float64(volume.scale),
+           translation=volume.translation)
+  return buf.getvalue()
+
+
+def decode_record(data: bytes) -> dict[str, np.ndarray]:
+  with np.load(io.BytesIO(data), allow_pickle=False) as z:
+    return {k: z[k] for k in z.files}
+
+
+def process_item(item: Item, *, cfg: BuildConfig, out_dir: str, split: str) -> dict:
+  """Computes every variant of one character and writes items/NAME.vK.npz, then NAME.json.
+  Returns the marker dict.  Raises on unusable input (the caller logs and skips)."""
+  from jaxskel import augment, features
+  from jaxskel.io.meshes import Mesh
+
+  t0 = time.perf_counter()
+  loaded = item.load()
+  mesh, rig = loaded[:2]
+  category = (loaded[2] if len(loaded) > 2 else {}).get("category", item.category)
+  sk = rig.skeleton
+  if sk.num_joints > cfg.max_joints:
+    raise InputError(None, f"{sk.num_joints} joints, over max_joints={cfg.max_joints}")
+  if split == "train" and cfg.augment > 0:
+    if rig.weights is None:
+      variants = []
+    else:
+      variants = augment.variants(mesh, rig, seed=cfg.seed, index=_stable_int(item.name),
+                                  cfg=augment.AugmentConfig(num_variants=cfg.augment))
+  else:
+    variants = []
+  versions = [(Mesh(*mesh), sk, "original", {})] + [(v.mesh, v.skeleton, v.kind, v.params)
+                                                    for v in variants]
+  fcfg = features.FeatureConfig(resolution=cfg.resolution)
+  mirror = augment.mirror_pairs(sk)
+  records = []
+  items_dir = os.path.join(out_dir, "items")
+  for k, (m, s, kind, params) in enumerate(versions):
+    import warnings
+
+    with warnings.catch_warnings():
+      warnings.simplefilter("ignore", features.FeatureWarning)
+      vol = features.extract(m.vertices, m.faces, cfg=fcfg)
+    g = granularity(vol, s, percentile=cfg.granularity_percentile)
+    inside = float(np.mean(_inside(vol, s)))
+    data = encode_record(vol, s, mirror=mirror, granularity_value=g)
+    atomic.write_bytes(os.path.join(items_dir, f"{item.name}.v{k}.npz"), data)
+    records.append({"variant": k, "kind": kind, "granularity": g, "joints_inside": inside,
+                    "params": params})
+  marker = {"name": item.name, "identity": item.identity, "category": category,
+            "source": item.source, "split": split, "num_joints": sk.num_joints,
+            "records": records, "seconds": time.perf_counter() - t0, "meta": item.meta}
+  atomic.write_text(os.path.join(items_dir, f"{item.name}.json"), json.dumps(marker))
+  return marker
+
+
+def _inside(vol, skeleton) -> np.ndarray:
+  idx = np.clip(np.rint(vol.input_to_index(skeleton.joints)).astype(int), 0, vol.resolution - 1)
+  return vol.sdf[tuple(idx.T)] < 0.5 * vol.voxel_size
+
+
+def _stable_int(text: str) -> int:
+  return int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "little")
+
+
+def _worker(args):
+  item, cfg, out_dir, split = args
+  try:
+    return ("ok", process_item(item, cfg=cfg, out_dir=out_dir, split=split))
+  except (JaxskelError, ValueError, MemoryError) as e:
+    return ("skip", {"name": item.name, "reason": " ".join(str(e).split())[:300]})
+  except Exception as e:  # an unexpected failure on one item never aborts the build
+    tb = traceback.format_exc().splitlines()[-1]
+    return ("skip", {"name": item.name, "reason": f"{type(e).__name__}: {e}"[:300],
+                     "traceback": tb})
+
+
+# --------------------------------------------------------------------------------------- build
+
+
+def build(items: list[Item], out_dir: str | os.PathLike, *, cfg: BuildConfig = BuildConfig(),
+          workers: int = 1, log: Callable[[str], None] | None = None) -> dict:
+  """Builds (or resumes) a dataset.  Returns the manifest."""
+  out_dir = os.fspath(out_dir)
+  log = log or (lambda m: print(m, file=sys.stderr))
+  os.makedirs(os.path.join(out_dir, "items"), exist_ok=True)
+  manifest_path = os.path.join(out_dir, "manifest.json")
+  if os.path.exists(manifest_path):
+    old = json.loads(Path(manifest_path).read_text())
+    if old.get("resolution") != cfg.resolution:
+      raise JaxskelError(f"{out_dir}: existing dataset has resolution {old.get('resolution')}, "
+                         f"not {cfg.resolution}; use another --out")
+  names = [it.name for it in items]
+  if len(set(names)) != len(names):
+    raise JaxskelError("two characters share a name; names must be unique within a dataset")
+  skipped_path = os.path.join(out_dir, "skipped.jsonl")
+  todo = []
+  for it in items:
+    if os.path.exists(os.path.join(out_dir, "items", f"{it.name}.json")):
+      continue
+    split = it.meta.get("split") or split_of(it.identity, seed=cfg.seed,
+                                             fractions=cfg.split_fractions)
+    todo.append((it, cfg, out_dir, split))
+  log(f"{len(items) - len(todo)} of {len(items)} characters already built; {len(todo)} to go")
+  progress = Progress(len(todo), "building", unit="characters")
+  skipped = 0
+  t0 = time.perf_counter()
+  if todo:
+    if workers > 1:
+      ctx = multiprocessing.get_context("spawn")
+      with ctx.Pool(workers, initializer=_worker_init) as pool:
+        results = pool.imap_unordered(_worker, todo)
+        skipped += _collect(results, progress, skipped_path)
+    else:
+      skipped += _collect((_worker(a) for a in todo), progress, skipped_path)
+  progress.close()
+  elapsed = time.perf_counter() - t0
+  manifest = pack(out_dir, cfg=cfg)
+  manifest["last_build"] = {"characters": len(todo), "skipped": skipped, "seconds": elapsed,
+                            "workers": workers,
+                            "characters_per_second": (len(todo) - skipped) / elapsed
+                            if elapsed > 0 and todo else None}
+  atomic.write_text(manifest_path, json.dumps(manifest, indent=1))
+  log(f"built {len(todo) - skipped} characters in {elapsed:.1f} s ({skipped} skipped); "
+      f"records: " + ", ".join(f"{s} {manifest['splits'][s]['records']}" for s in SPLITS))
+  return manifest
+
+
+def _worker_init():
+  os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
+                        "intra_op_parallelism_threads=1")
+
+
+def _collect(results: Iterable, progress: Progress, skipped_path: str) -> int:
+  skipped = 0
+  for status, info in results:
+    if status == "skip":
+      skipped += 1
+      with open(skipped_path, "a") as f:
+        f.write(json.dumps(info) + "\n")
+      progress.update(extra=f"skipped {info['name']}: {info['reason'][:60]}")
+    else:
+      progress.update(extra=info["name"])
+  return skipped
+
+
+def pack(out_dir: str, *, cfg: BuildConfig) -> dict:
+  """Packs items/ into per-split ArrayRecord shards and index files; returns the manifest."""
+  from array_record.python.array_record_module import ArrayRecordWriter
+
+  markers = []
+  for p in sorted(glob.glob(os.path.join(out_dir, "items", "*.json"))):
+    try:
+      markers.append(json.loads(Path(p).read_text()))
+    except (OSError, json.JSONDecodeError):
+      continue
+  shards_dir, index_dir = os.path.join(out_dir, "shards"), os.path.join(out_dir, "index")
+  tmp_shards, tmp_index = shards_dir + ".partial", index_dir + ".partial"
+  for d in (tmp_shards, tmp_index):
+    if os.path.exists(d):
+      import shutil
+      shutil.rmtree(d)
+    os.makedirs(d)
+  splits = {}
+  for split in SPLITS:
+    ms = [m for m in markers if m["split"] == split]
+    shard, size, count, files = None, 0, 0, []
+    with open(os.path.join(tmp_index, f"{split}.jsonl"), "w") as index:
+      for m in ms:
+        for r in m["records"]:
+          path = os.path.join(out_dir, "items", f"{m['name']}.v{r['variant']}.npz")
+          data = Path(path).read_bytes()
+          if shard is None or size + len(data) > cfg.shard_bytes:
+            if shard is not None:
+              shard.close()
+            files.append(f"{split}-{len(files):05d}.array_record")
+            shard = ArrayRecordWriter(os.path.join(tmp_shards, files[-1]), "group_size:1")
+            size = 0
+          shard.write(data)
+          size += len(data)
+          index.write(json.dumps({"name": m["name"], "identity": m["identity"],
+                                  "variant": r["variant"], "kind": r["kind"],
+                                  "category": m["category"], "source": m["source"],
+                                  "num_joints": m["num_joints"], "granularity": r["granularity"],
+                                  "shard": files[-1]}) + "\n")
+          count += 1
+    if shard is not None:
+      shard.close()
+    splits[split] = {"characters": len(ms), "records": count, "shards": files}
+  import shutil
+
+  for tmp, final in ((tmp_shards, shards_dir), (tmp_index, index_dir)):
+    if os.path.exists(final):
+      shutil.rmtree(final)
+    os.replace(tmp, final)
+  from jaxskel import features
+
+  return {"format": FORMAT, "resolution": cfg.resolution, "build_config": dataclasses.asdict(cfg),
+          "feature_config": dataclasses.asdict(features.FeatureConfig(resolution=cfg.resolution)),
+          "splits": splits, "characters": len(markers)}
+
+
+def read_manifest(directory: str | os.PathLike) -> dict:
+  path = os.path.join(os.fspath(directory), "manifest.json")
+  if not os.path.exists(path):
+    raise InputError(directory, "not a jaxskel dataset (no manifest.json; build one with "
+                     "`jaxskel data build`)")
+  manifest = json.loads(Path(path).read_text())
+  if manifest.get("format") != FORMAT:
+    raise InputError(path, f"unknown dataset format {manifest.get('format')!r}")
+  return manifest
+
+
+# ------------------------------------------------------------------------------- data source
+
+
+class SkeletonSource:
+  """A grain random-access source over one split's shards: ``source[i]`` is a dict of arrays
+  (decoded record, joints padded to ``max_joints``: ``joints``, ``joint_valid``, ``parents``,
+  ``mirror``), ready for `jaxskel.targets` and the model."""
+
+  def __init__(self, directory: str | os.PathLike, split: str, *, max_joints: int = 192):
+    import grain
+
+    self.directory = os.fspath(directory)
+    self.manifest = read_manifest(directory)
+    if split not in self.manifest["splits"]:
+      raise InputError(directory, f"no split {split!r}")
+    files = [os.path.join(self.directory, "shards", f)
+             for f in self.manifest["splits"][split]["shards"]]
+    self.split = split
+    self.max_joints = max_joints
+    self.resolution = int(self.manifest["resolution"])
+    self._source = grain.sources.ArrayRecordDataSource(files) if files else None
+    with open(os.path.join(self.directory, "index", f"{split}.jsonl")) as f:
+      self.index = [json.loads(line) for line in f]
+
+  def __len__(self) -> int:
+    return 0 if self._source is None else len(self._source)
+
+  def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+    rec = decode_record(self._source[int(i)])
+    return pad_record(rec, self.max_joints)
+
+  def __repr__(self):
+    return f"SkeletonSource({self.directory!r}, {self.split!r}, {len(self)} records)"
+
+
+def pad_record(rec: dict, max_joints: int) -> dict[str, np.ndarray]:
+  j = rec["joints"].astype(np.float32)
+  n = len(j)
+  if n > max_joints:
+    raise ValueError(f"record has {n} joints > max_joints={max_joints}")
+  joints = np.zeros((max_joints, 3), np.float32)
+  joints[:n] = j
+  parents = np.full(max_joints, -1, np.int32)
+  parents[:n] = rec["parents"]
+  mirror = np.full(max_joints, -1, np.int32)
+  mirror[:n] = rec["mirror"]
+  valid = np.zeros(max_joints, bool)
+  valid[:n] = True
+  return {"volume": np.moveaxis(rec["channels"], 0, -1).astype(np.float32),
+          "mask": rec["mask"].astype(bool), "joints": joints, "joint_valid": valid,
+          "parents": parents, "mirror": mirror,
+          "granularity": np.float32(rec["granularity"])}
+
+
+def mirror_example(ex: dict) -> dict:
+  """Reflects an example across the grid's x mid-plane (the features are invariant under
+  reflection; joints map x → N-1-x).  The skeleton is unchanged as a tree."""
+  n = ex["volume"].shape[0]
+  out = dict(ex)
+  out["volume"] = ex["volume"][::-1].copy()
+  out["mask"] = ex["mask"][::-1].copy()
+  joints = ex["joints"].copy()
+  joints[:, 0] = np.where(ex["joint_valid"], (n - 1) - joints[:, 0], 0.0)
+  out["joints"] = joints
+  return out
+
+
+# --------------------------------------------------------------------------------------- stats
+
+
+def stats(directory: str | os.PathLike) -> dict:
+  """Counts per split, category and source; joint-count histogram data; skipped items."""
+  manifest = read_manifest(directory)
+  d = os.fspath(directory)
+  out = {"splits": {}, "categories": {}, "sources": {}, "joint_counts": [], "skipped": []}
+  seen = set()
+  for split in SPLITS:
+    path = os.path.join(d, "index", f"{split}.jsonl")
+    rows = [json.loads(l) for l in open(path)] if os.path.exists(path) else []
+    out["splits"][split] = {"records": len(rows),
+                            "characters": len({r["name"] for r in rows})}
+    for r in rows:
+      if r["name"] in seen:
+        continue
+      seen.add(r["name"])
+      out["categories"][r["category"]] = out["categories"].get(r["category"], 0) + 1
+      out["sources"][r["source"]] = out["sources"].get(r["source"], 0) + 1
+      out["joint_counts"].append(r["num_joints"])
+  skipped = os.path.join(d, "skipped.jsonl")
+  if os.path.exists(skipped):
+    out["skipped"] = [json.loads(l) for l in open(skipped)]
+  out["resolution"] = manifest["resolution"]
+  return out
+
+
+def joint_histogram_png(st: dict, path: str | os.PathLike) -> None:
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  counts = np.asarray(st["joint_counts"])
+  fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
+  if len(counts):
+    bins = np.arange(counts.min(), counts.max() + 2) - 0.5 if counts.max() - counts.min() < 60 \
+        else 40
+    ax.hist(counts, bins=bins, color="#4477aa", edgecolor="white")
+  ax.set_xlabel("joints per character")
+  ax.set_ylabel("characters")
+  ax.set_title(f"Joint counts ({len(counts)} characters)")
+  fig.tight_layout()
+  with atomic.atomic_path(path) as tmp:
+    fig.savefig(tmp, format="png")
+  plt.close(fig)

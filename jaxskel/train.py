@@ -1,0 +1,441 @@
+"""Training: the experiment config, a pure jitted `train_step`, the grain pipeline, and the loop.
+
+    state = create_state(key, cfg=cfg)                    # a pytree (TrainState)
+    step_fn = make_train_step(cfg)                        # jit, donates the state
+    state, metrics = step_fn(state, batch)
+
+The loop (`fit`) feeds batches from a grain pipeline (seeded shuffle, random_map mirror
+augmentation, batch with drop_remainder, prefetch threads), validates every
+``train.eval_every`` steps, writes ``WORKDIR/metrics.jsonl`` (one JSON object per line with
+``step``, ``split`` and ``loss``) and TensorBoard event files, and checkpoints with
+`jaxskel.checkpoint.Checkpointer` (last K and best by validation loss).  Rerunning the same
+command resumes from the last complete checkpoint; on CPU the resumed run is bit-identical.
+
+Data parallelism: the batch is sharded over every device along a ``data`` mesh axis and the
+state is replicated (`jax.sharding`); gradients are all-reduced by XLA's partitioner.  On
+several hosts, call `jax.distributed.initialize()` first (``jaxskel train --distributed``): each
+process reads its own slice of every global batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from typing import Any, Callable, Iterator
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxskel import losses, model, targets
+from jaxskel.errors import JaxskelError
+from jaxskel.progress import Progress
+
+
+# --------------------------------------------------------------------------------------- config
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+  """dir: a dataset built by `jaxskel data build` (its resolution must equal model.grid).
+  batch_size: global batch.  max_joints: padding of the skeleton arrays.  mirror_prob:
+  probability of the x-mirror random_map.  num_threads / prefetch: grain read threads and
+  prefetch buffer.  train_split / val_split: split names.  val_limit: at most this many
+  validation records per evaluation (None: all)."""
+
+  dir: str = ""
+  batch_size: int = 4
+  max_joints: int = 192
+  mirror_prob: float = 0.5
+  num_threads: int = 2
+  prefetch: int = 4
+  train_split: str = "train"
+  val_split: str = "val"
+  val_limit: int | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+  """Adam (the paper: lr 1e-4).  weight_decay with mode "l2" adds wd·θ to the gradient before
+  Adam, as PyTorch's Adam(weight_decay=...) in the authors' code (1e-4); "decoupled" is AdamW.
+  schedule: "constant" or "cosine" (to 0 at train.steps) after ``warmup_steps`` of linear
+  warm-up.  grad_clip_norm: global-norm clipping (None: off)."""
+
+  lr: float = 1e-4
+  weight_decay: float = 0.0
+  weight_decay_mode: str = "l2"
+  b1: float = 0.9
+  b2: float = 0.999
+  eps: float = 1e-8
+  schedule: str = "constant"
+  warmup_steps: int = 0
+  grad_clip_norm: float | None = None
+
+  def __post_init__(self):
+    if self.weight_decay_mode not in ("l2", "decoupled"):
+      raise ValueError("weight_decay_mode must be 'l2' or 'decoupled'")
+    if self.schedule not in ("constant", "cosine"):
+      raise ValueError("schedule must be 'constant' or 'cosine'")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+  """steps: total optimizer steps.  eval_every / checkpoint_every / log_every: in steps.
+  keep: checkpoints kept besides the best.  seed: parameter init and dropout
+  (``fold_in(key(seed), step)``) and the data order."""
+
+  steps: int = 1000
+  eval_every: int = 200
+  checkpoint_every: int = 200
+  log_every: int = 10
+  keep: int = 3
+  seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+  name: str = "experiment"
+  model: model.ModelConfig = model.ModelConfig()
+  loss: losses.LossConfig = losses.LossConfig()
+  targets: targets.TargetConfig = targets.TargetConfig()
+  optim: OptimConfig = OptimConfig()
+  data: DataConfig = DataConfig()
+  train: TrainConfig = TrainConfig()
+
+
+# ---------------------------------------------------------------------------------------- state
+
+
+@flax.struct.dataclass
+class TrainState:
+  step: jax.Array
+  params: Any
+  batch_stats: Any
+  opt_state: Any
+
+
+def make_optimizer(cfg: OptimConfig, total_steps: int) -> optax.GradientTransformation:
+  if cfg.schedule == "cosine":
+    lr = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(cfg.warmup_steps, 0),
+                                            max(total_steps, cfg.warmup_steps + 1), 0.0)
+  elif cfg.warmup_steps > 0:
+    lr = optax.linear_schedule(0.0, cfg.lr, cfg.warmup_steps)
+  else:
+    lr = cfg.lr
+  parts = []
+  if cfg.grad_clip_norm:
+    parts.append(optax.clip_by_global_norm(cfg.grad_clip_norm))
+  if cfg.weight_decay and cfg.weight_decay_mode == "l2":
+    parts.append(optax.add_decayed_weights(cfg.weight_decay))
+    parts.append(optax.adam(lr, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps))
+  elif cfg.weight_decay:
+    parts.append(optax.adamw(lr, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps,
+                             weight_decay=cfg.weight_decay))
+  else:
+    parts.append(optax.adam(lr, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps))
+  return optax.chain(*parts)
+
+
+def create_state(key: jax.Array, *, cfg: ExperimentConfig) -> TrainState:
+  params, batch_stats = model.init(key, cfg=cfg.model)
+  opt = make_optimizer(cfg.optim, cfg.train.steps)
+  return TrainState(step=jnp.zeros((), jnp.int32), params=params, batch_stats=batch_stats,
+                    opt_state=opt.init(params))
+
+
+def abstract_state(*, cfg: ExperimentConfig) -> TrainState:
+  """The state's shapes and dtypes without allocating it (`jax.eval_shape`)."""
+  return jax.eval_shape(lambda k: create_state(k, cfg=cfg), jax.random.key(0))
+
+
+# ------------------------------------------------------------------------------------ the step
+
+
+def batch_targets(batch: dict, *, grid: int, cfg: targets.TargetConfig):
+  """Joint and bone target maps for a batch of padded skeletons (vmapped)."""
+  def one(joints, valid, parents):
+    heads = joints[jnp.maximum(parents, 0)]
+    bone_valid = valid & (parents >= 0)
+    sk = {"joints": joints, "joint_valid": valid, "bone_heads": heads, "bone_tails": joints,
+          "bone_valid": bone_valid}
+    return targets.heatmaps(sk, grid=grid, cfg=cfg)
+
+  return jax.vmap(one)(batch["joints"], batch["joint_valid"], batch["parents"])
+
+
+def loss_fn(params, batch_stats, batch, rng, *, cfg: ExperimentConfig, train: bool):
+  jt, bt = batch_targets(batch, grid=cfg.model.grid, cfg=cfg.targets)
+  outputs, new_stats = model.apply(params, batch_stats, batch["volume"], batch["granularity"],
+                                   train=train, rng=rng, cfg=cfg.model)
+  loss, parts = losses.batch_loss(outputs, jt, bt, batch["mask"], cfg=cfg.loss)
+  return loss, (new_stats, parts)
+
+
+def make_train_step(cfg: ExperimentConfig) -> Callable:
+  """`train_step(state, batch) -> (state, metrics)`, jitted, donating the old state."""
+  opt = make_optimizer(cfg.optim, cfg.train.steps)
+  base = jax.random.key(cfg.train.seed)
+
+  def train_step(state: TrainState, batch: dict):
+    rng = jax.random.fold_in(base, state.step)
+    (loss, (new_stats, parts)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+        state.params, state.batch_stats, batch, rng, cfg=cfg, train=True)
+    updates, opt_state = opt.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    metrics = {"loss": loss, "grad_norm": optax.global_norm(grads), **parts}
+    return TrainState(step=state.step + 1, params=params, batch_stats=new_stats,
+                      opt_state=opt_state), metrics
+
+  return jax.jit(train_step, donate_argnums=(0,))
+
+
+def make_eval_step(cfg: ExperimentConfig) -> Callable:
+  def eval_step(state: TrainState, batch: dict):
+    loss, (_, parts) = loss_fn(state.params, state.batch_stats, batch, None, cfg=cfg,
+                               train=False)
+    return {"loss": loss, **parts}
+
+  return jax.jit(eval_step)
+
+
+# ------------------------------------------------------------------------------------ sharding
+
+
+def data_mesh() -> jax.sharding.Mesh:
+  return jax.make_mesh((jax.device_count(),), ("data",),
+                       axis_types=(jax.sharding.AxisType.Auto,))
+
+
+def shard_batch(batch: dict, mesh: jax.sharding.Mesh) -> dict:
+  """Local (per-process) numpy batch → global arrays sharded over ``data`` on the batch axis."""
+  sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+  return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v))
+          for k, v in batch.items()}
+
+
+def replicate(tree, mesh: jax.sharding.Mesh):
+  sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+  return jax.device_put(tree, sharding)
+
+
+# ----------------------------------------------------------------------------------------- data
+
+
+class MirrorAugment:
+  """grain random_map: reflect the example across the grid's x mid-plane with probability p."""
+
+  def __init__(self, p: float):
+    self.p = p
+
+  def random_map(self, example: dict, rng: np.random.Generator) -> dict:
+    from jaxskel.data.dataset import mirror_example
+
+    return mirror_example(example) if rng.uniform() < self.p else example
+
+
+def train_dataset(cfg: ExperimentConfig):
+  """The training pipeline as a grain MapDataset of global batches (index = step), so the
+  batch of any step is known without replaying the ones before it."""
+  import grain
+
+  from jaxskel.data.dataset import SkeletonSource
+
+  source = SkeletonSource(cfg.data.dir, cfg.data.train_split, max_joints=cfg.data.max_joints)
+  if source.resolution != cfg.model.grid:
+    raise JaxskelError(f"{cfg.data.dir}: dataset resolution {source.resolution} differs from "
+                       f"model.grid {cfg.model.grid} (set --cfg.model.grid={source.resolution})")
+  if len(source) < cfg.data.batch_size:
+    raise JaxskelError(f"{cfg.data.dir}: {len(source)} training records, fewer than one batch "
+                       f"of {cfg.data.batch_size}")
+  ds = (grain.MapDataset.source(source).seed(cfg.train.seed).shuffle().repeat()
+        .random_map(_RandomMap(cfg.data.mirror_prob)).batch(cfg.data.batch_size,
+                                                           drop_remainder=True))
+  return ds, source
+
+
+class _RandomMap:
+  """Adapter: grain's MapDataset.random_map calls fn(element, rng)."""
+
+  def __init__(self, p):
+    self.aug = MirrorAugment(p)
+
+  def __call__(self, example, rng):
+    return self.aug.random_map(example, rng)
+
+
+def train_iterator(cfg: ExperimentConfig, start_step: int):
+  """A prefetching iterator over this process's share of the global batches from `start_step`."""
+  import grain
+
+  ds, _ = train_dataset(cfg)
+  n, i = jax.process_count(), jax.process_index()
+  per = cfg.data.batch_size // n
+  ds = ds[start_step:].map(lambda b: {k: v[i * per:(i + 1) * per] for k, v in b.items()})
+  it = ds.to_iter_dataset(grain.ReadOptions(num_threads=cfg.data.num_threads,
+                                            prefetch_buffer_size=cfg.data.prefetch))
+  return iter(it)
+
+
+def val_batches(cfg: ExperimentConfig) -> list[dict]:
+  from jaxskel.data.dataset import SkeletonSource
+
+  try:
+    source = SkeletonSource(cfg.data.dir, cfg.data.val_split, max_joints=cfg.data.max_joints)
+  except Exception:
+    return []
+  n = len(source) if cfg.data.val_limit is None else min(len(source), cfg.data.val_limit)
+  b = cfg.data.batch_size
+  out = []
+  for s in range(0, n - n % b if n >= b else 0, b):
+    items = [source[i] for i in range(s, s + b)]
+    out.append({k: np.stack([it[k] for it in items]) for k in items[0]})
+  if not out and n:  # fewer records than a batch: repeat them to fill one (loss is a mean)
+    items = [source[i % n] for i in range(b)]
+    out.append({k: np.stack([it[k] for it in items]) for k in items[0]})
+  return out
+
+
+# ------------------------------------------------------------------------------------- logging
+
+
+class MetricsWriter:
+  """metrics.jsonl (one object per line: step, split, loss, ...) and TensorBoard events."""
+
+  def __init__(self, workdir: str):
+    self.path = os.path.join(workdir, "metrics.jsonl")
+    self.tb = None
+    if jax.process_index() == 0:
+      try:
+        from tensorboardX import SummaryWriter
+
+        self.tb = SummaryWriter(os.path.join(workdir, "tensorboard"))
+      except ImportError:  # optional: metrics.jsonl is always written
+        self.tb = None
+
+  def write(self, step: int, split: str, metrics: dict):
+    if jax.process_index() != 0:
+      return
+    row = {"step": int(step), "split": split, "time": time.time(),
+           **{k: float(v) for k, v in metrics.items()}}
+    with open(self.path, "a") as f:
+      f.write(json.dumps(row) + "\n")
+    if self.tb is not None:
+      for k, v in metrics.items():
+        self.tb.add_scalar(f"{split}/{k}", float(v), int(step))
+      self.tb.flush()
+
+  def truncate_after(self, step: int):
+    """Drops lines past `step` (a resumed run rewrites what the killed one logged after its
+    last checkpoint)."""
+    if not os.path.exists(self.path) or jax.process_index() != 0:
+      return
+    keep = []
+    with open(self.path) as f:
+      for line in f:
+        try:
+          if json.loads(line)["step"] <= step:
+            keep.append(line)
+        except (json.JSONDecodeError, KeyError):
+          continue
+    from jaxskel.io import atomic
+
+    atomic.write_text(self.path, "".join(keep))
+
+  def close(self):
+    if self.tb is not None:
+      self.tb.close()
+
+
+# ---------------------------------------------------------------------------------------- loop
+
+
+def fit(cfg: ExperimentConfig, workdir: str, *, log: Callable[[str], None] | None = None,
+        progress: bool = True) -> dict:
+  """Trains (or resumes) under `workdir`.  Returns a summary dict."""
+  from jaxskel import config as config_lib
+  from jaxskel.checkpoint import Checkpointer
+
+  log = log or (lambda m: print(m, file=sys.stderr))
+  os.makedirs(workdir, exist_ok=True)
+  if cfg.data.batch_size % jax.process_count():
+    raise JaxskelError(f"batch_size {cfg.data.batch_size} is not divisible by "
+                       f"{jax.process_count()} processes")
+  mesh = data_mesh()
+  if cfg.data.batch_size % jax.device_count():
+    raise JaxskelError(f"batch_size {cfg.data.batch_size} is not divisible by "
+                       f"{jax.device_count()} devices")
+  ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), keep=cfg.train.keep, log=log)
+  cfg_dict = config_lib.to_dict(cfg)
+  restored = ckpt.restore(abstract_state(cfg=cfg))
+  if restored is None:
+    state = create_state(jax.random.key(cfg.train.seed), cfg=cfg)
+    start = 0
+    log(f"starting {cfg.name}: {model.num_params(state.params):,} parameters, "
+        f"{jax.device_count()} device(s) ({jax.devices()[0].platform})")
+  else:
+    state, meta, start = restored
+    if meta.get("config") and meta["config"] != json.loads(json.dumps(cfg_dict)):
+      log("jaxskel: warning: the config differs from the checkpoint's; resuming with the new one")
+    log(f"resuming {cfg.name} from step {start}")
+  state = replicate(state, mesh)
+  writer = MetricsWriter(workdir)
+  writer.truncate_after(start)
+  train_step, eval_step = make_train_step(cfg), make_eval_step(cfg)
+  val = val_batches(cfg)
+  it = train_iterator(cfg, start)
+  bar = Progress(cfg.train.steps, "training", unit="steps", start=start) if progress else None
+  best = None
+  t_last, last_step = time.perf_counter(), start
+  step = start
+  summary = {"start_step": start}
+  try:
+    while step < cfg.train.steps:
+      batch = shard_batch(next(it), mesh)
+      state, metrics = train_step(state, batch)
+      step += 1
+      if step % cfg.train.log_every == 0 or step == cfg.train.steps:
+        m = jax.device_get(metrics)
+        if not np.isfinite(m["loss"]):
+          raise JaxskelError(f"loss became {m['loss']} at step {step}; stopped. The last good "
+                             f"checkpoint (step {ckpt.latest_step()}) is kept; lower "
+                             "--cfg.optim.lr or enable --cfg.optim.grad_clip_norm")
+        now = time.perf_counter()
+        eps = (step - last_step) * cfg.data.batch_size / max(now - t_last, 1e-9)
+        t_last, last_step = now, step
+        writer.write(step, "train", {**m, "examples_per_second": eps})
+        if bar:
+          bar.update(cfg.train.log_every if step % cfg.train.log_every == 0 else
+                     step - bar.done, extra=f"loss {float(m['loss']):.4f} {eps:.2f} ex/s")
+      val_loss = None
+      if val and (step % cfg.train.eval_every == 0 or step == cfg.train.steps):
+        vals = [jax.device_get(eval_step(state, shard_batch(b, mesh))) for b in val]
+        vm = {k: float(np.mean([v[k] for v in vals])) for k in vals[0]}
+        writer.write(step, "val", vm)
+        val_loss = vm["loss"]
+        best = val_loss if best is None else min(best, val_loss)
+        summary.setdefault("val_history", []).append((step, val_loss))
+      if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps or val_loss is not None:
+        ckpt.save(step, jax.device_get(state), meta={
+            "config": cfg_dict, "data_iterator": {"next_batch": step}, "step": step},
+            metrics=None if val_loss is None else {"val_loss": val_loss})
+  finally:
+    if bar:
+      bar.close()
+    writer.close()
+    ckpt.close()
+  summary.update(final_step=step, best_val_loss=best, state=state)
+  return summary
+
+
+def read_metrics(workdir: str) -> list[dict]:
+  path = os.path.join(workdir, "metrics.jsonl")
+  if not os.path.exists(path):
+    return []
+  with open(path) as f:
+    return [json.loads(l) for l in f if l.strip()]
