@@ -76,6 +76,16 @@ def _mesh_stats(vertices: np.ndarray, faces: np.ndarray) -> dict:
 def cmd_info(args) -> int:
   from jaxskel.io import meshes
 
+  if args.model:
+    from jaxskel import config, model
+
+    cfg = config.load_config(args.model, _overrides(args))
+    mcfg = getattr(cfg, "model", cfg)
+    print(model.describe(cfg=mcfg))
+    return 0
+  if args.mesh is None:
+    raise JaxskelError("info: give a MESH or --model CONFIG")
+  _overrides(args)
   mesh = meshes.load_mesh(args.mesh, cfg=_load_cfg(args))
   stats = _mesh_stats(mesh.vertices, mesh.faces)
   _, transform = meshes.normalize(mesh.vertices)
@@ -166,6 +176,166 @@ def cmd_bind(args) -> int:
   return 0
 
 
+def _warn_features(fn):
+  """Runs fn() turning FeatureWarnings into 'jaxskel: warning:' lines."""
+  import warnings
+
+  from jaxskel.features import FeatureWarning
+
+  with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always", FeatureWarning)
+    out = fn()
+  for w in caught:
+    if issubclass(w.category, FeatureWarning):
+      print(f"jaxskel: warning: {w.message}", file=sys.stderr)
+  return out
+
+
+def cmd_features(args) -> int:
+  from jaxskel import features, plotting
+  from jaxskel.io import meshes
+
+  mesh = meshes.load_mesh(args.mesh, cfg=_load_cfg(args))
+  cfg = features.FeatureConfig(resolution=args.resolution)
+  volume = _warn_features(lambda: features.extract(mesh.vertices, mesh.faces, cfg=cfg,
+                                                   path=args.mesh))
+  features.save_volume(args.output, volume)
+  print(plotting.summary(volume))
+  print(f"wrote {args.output}")
+  return 0
+
+
+def cmd_show(args) -> int:
+  from jaxskel import features, plotting
+
+  volume = features.load_volume(args.volume)
+  plotting.plot_cross_sections(volume, axis=args.axis, index=args.slice, out_path=args.output)
+  print(f"wrote {args.output}")
+  return 0
+
+
+def cmd_predict(args) -> int:
+  from jaxskel import features, plotting
+  from jaxskel.io import meshes
+
+  for path in args.meshes:
+    mesh = meshes.load_mesh(path, cfg=_load_cfg(args))
+    stats = _mesh_stats(mesh.vertices, mesh.faces)
+    print(f"{path}: {stats['vertices']} vertices, {stats['faces']} faces, "
+          f"{stats['components']} components, "
+          f"{'watertight' if stats['watertight'] else 'not watertight'}")
+    cfg = features.FeatureConfig(resolution=args.resolution)
+    volume = _warn_features(lambda: features.extract(mesh.vertices, mesh.faces, cfg=cfg,
+                                                     path=path))
+    print(plotting.summary(volume))
+  print("jaxskel: no trained model ships with this version yet, so no skeleton was predicted "
+        f"and {args.output} was not written (the model arrives with the training issues).",
+        file=sys.stderr)
+  return 0
+
+
+def cmd_data(args) -> int:
+  return args.data_run(args)
+
+
+def cmd_data_procedural(args) -> int:
+  from jaxskel.data import procedural
+
+  files = procedural.generate_many(args.n, args.seed, category=args.category, out_dir=args.output)
+  print(f"{len(files) // 3} characters in {args.output}")
+  return 0
+
+
+def cmd_data_makehuman(args) -> int:
+  from jaxskel.data import makehuman
+
+  files = makehuman.generate_many(args.n, args.seed, rig=args.rig, out_dir=args.output, log=print)
+  print(f"{len(files) // 3} characters in {args.output}")
+  return 0
+
+
+def cmd_data_build(args) -> int:
+  from jaxskel.data import dataset
+
+  items = []
+  if args.source in ("procedural", "makehuman") and not args.dirs:
+    if args.n is None:
+      raise JaxskelError(f"data build --source {args.source}: give -n N (generate in-process) or "
+                         "folders of generated characters")
+    items = (dataset.procedural_items(args.n, args.seed, args.category)
+             if args.source == "procedural" else dataset.makehuman_items(args.n, args.seed,
+                                                                         args.rig))
+  for d in args.dirs:
+    if args.source == "rignet":
+      items += dataset.rignet_items(d)
+    elif args.source == "gltf":
+      items += dataset.gltf_items(d)
+    else:
+      items += dataset.folder_items(d, args.source)
+  if not items:
+    raise JaxskelError("data build: no characters found")
+  cfg = dataset.BuildConfig(resolution=args.resolution, seed=args.seed, augment=args.augment,
+                            max_joints=args.max_joints)
+  manifest = dataset.build(items, args.out, cfg=cfg, workers=args.workers, log=print)
+  rate = manifest["last_build"]["characters_per_second"]
+  if rate:
+    print(f"throughput: {rate * 60:.1f} characters/minute with {args.workers} worker(s)")
+  return 0
+
+
+def cmd_data_stats(args) -> int:
+  from jaxskel.data import dataset
+
+  st = dataset.stats(args.dir)
+  print(f"{args.dir} (resolution {st['resolution']})")
+  for split, v in st["splits"].items():
+    print(f"  {split:<6} {v['characters']:>6} characters {v['records']:>7} records")
+  print("  categories: " + ", ".join(f"{k} {v}" for k, v in sorted(st["categories"].items())))
+  print("  sources:    " + ", ".join(f"{k} {v}" for k, v in sorted(st["sources"].items())))
+  if st["joint_counts"]:
+    jc = np.asarray(st["joint_counts"])
+    print(f"  joints per character: min {jc.min()}, median {int(np.median(jc))}, max {jc.max()}")
+  if st["skipped"]:
+    print(f"  skipped {len(st['skipped'])}: " + "; ".join(
+        f"{s['name']} ({s['reason'][:60]})" for s in st["skipped"][:5]))
+  if args.png:
+    dataset.joint_histogram_png(st, args.png)
+    print(f"  wrote {args.png}")
+  return 0
+
+
+def _overrides(args) -> list[str]:
+  bad = [a for a in args.unknown if not a.startswith("--cfg.")]
+  if bad:
+    raise JaxskelError(f"unrecognized arguments: {' '.join(bad)} (config overrides look like "
+                       "--cfg.optim.lr=3e-4)")
+  return list(args.unknown)
+
+
+def cmd_train(args) -> int:
+  from jaxskel import config, train
+
+  if args.distributed:
+    import jax
+
+    jax.distributed.initialize()
+  cfg = config.load_config(args.config, _overrides(args))
+  summary = train.fit(cfg, args.workdir, log=print)
+  print(f"finished at step {summary['final_step']}; best validation loss "
+        f"{summary['best_val_loss'] if summary['best_val_loss'] is not None else 'n/a'}; "
+        f"metrics in {os.path.join(args.workdir, 'metrics.jsonl')}")
+  return 0
+
+
+def cmd_sweep(args) -> int:
+  from jaxskel import sweep
+
+  table = sweep.run_sweep(args.sweep, args.workdir, parallel=args.parallel,
+                          extra_overrides=_overrides(args), log=print)
+  print(table)
+  return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
   parser = _Parser(prog="jaxskel", description=(
       "Predict and handle animation skeletons for 3D character meshes. "
@@ -181,9 +351,11 @@ def build_parser() -> argparse.ArgumentParser:
 
   p = sub.add_parser("info", parents=[common], help="report a mesh: size, components, "
                      "watertightness, bounds", description="Report a mesh file.")
-  p.add_argument("mesh", help="OBJ, PLY, STL, OFF, GLB or glTF file")
+  p.add_argument("mesh", nargs="?", help="OBJ, PLY, STL, OFF, GLB or glTF file")
   p.add_argument("--json", action="store_true", help="print the report as JSON")
-  p.set_defaults(run=cmd_info)
+  p.add_argument("--model", metavar="CONFIG", help="instead of a mesh: print the network of a "
+                 "config file (FILE[:ARG]) with per-layer parameter shapes and the total")
+  p.set_defaults(run=cmd_info, allow_unknown=True)
 
   p = sub.add_parser("convert", parents=[common], help="import an artist rig from a skinned "
                      "glTF/GLB", description="Import the mesh and rig of a skinned glTF/GLB.")
@@ -204,13 +376,92 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--weights", choices=("heat", "nearest"), default="heat",
                  help="skin weights: bone heat diffusion (default) or nearest bone")
   p.set_defaults(run=cmd_bind)
+
+  p = sub.add_parser("features", parents=[common], help="compute the network's input volume",
+                     description="Compute the five feature channels (sdf, k1, k2, lsd, density) "
+                     "and the mask on an N³ grid and write them as .npz.")
+  p.add_argument("mesh")
+  p.add_argument("-o", "--output", required=True, help="output .npz")
+  p.add_argument("--resolution", type=int, default=88, help="grid size N (default 88)")
+  p.set_defaults(run=cmd_features)
+
+  p = sub.add_parser("show", help="draw the cross-sections of a feature volume",
+                     description="Draw every channel of a feature volume (.npz) side by side.")
+  p.add_argument("volume", help=".npz written by `jaxskel features`")
+  p.add_argument("--axis", choices=("x", "y", "z"), default="z")
+  p.add_argument("--slice", type=int, default=None, help="slice index (default: the middle of "
+                 "the shape)")
+  p.add_argument("-o", "--output", required=True, help="output .png")
+  p.set_defaults(run=cmd_show)
+
+  p = sub.add_parser("predict", parents=[common], help="predict a skeleton for meshes",
+                     description="Predict an animation skeleton for each mesh.")
+  p.add_argument("meshes", nargs="+", metavar="MESH")
+  p.add_argument("-o", "--output", required=True, help="output .glb, .json, .txt or .bvh "
+                 "(or a folder for several meshes)")
+  p.add_argument("--resolution", type=int, default=88)
+  p.set_defaults(run=cmd_predict)
+
+  p = sub.add_parser("data", help="make and build training data",
+                     description="Generate characters, build datasets, print their statistics.")
+  dsub = p.add_subparsers(dest="data_command", metavar="SUBCOMMAND", parser_class=_Parser)
+  dsub.required = True
+  q = dsub.add_parser("procedural", help="procedural rigged creatures")
+  q.add_argument("-n", type=int, required=True, help="number of characters")
+  q.add_argument("--seed", type=int, default=0)
+  q.add_argument("--category", default=None)
+  q.add_argument("-o", "--output", required=True, help="output folder")
+  q.set_defaults(run=cmd_data_procedural)
+  q = dsub.add_parser("makehuman", help="MakeHuman bodies with artist rigs (MPFB2, CC0)")
+  q.add_argument("-n", type=int, required=True, help="number of bodies")
+  q.add_argument("--seed", type=int, default=0)
+  q.add_argument("--rig", default=None, help="one rig (default: all)")
+  q.add_argument("-o", "--output", required=True, help="output folder")
+  q.set_defaults(run=cmd_data_makehuman)
+  q = dsub.add_parser("build", help="compute features and skeleton records into shards")
+  q.add_argument("--source", required=True, choices=("procedural", "makehuman", "rignet", "gltf",
+                                                     "folder"))
+  q.add_argument("dirs", nargs="*", metavar="DIR", help="input folders (procedural/makehuman: "
+                 "generated files; rignet: RigNet layout; gltf: skinned .glb files)")
+  q.add_argument("-n", type=int, default=None, help="procedural/makehuman: generate N in-process")
+  q.add_argument("--seed", type=int, default=0)
+  q.add_argument("--category", default=None)
+  q.add_argument("--rig", default=None)
+  q.add_argument("--out", required=True, help="dataset folder (resumes when it exists)")
+  q.add_argument("--resolution", type=int, default=88)
+  q.add_argument("--workers", type=int, default=1)
+  q.add_argument("--augment", type=int, default=5, help="variants per training character")
+  q.add_argument("--max-joints", type=int, default=192)
+  q.set_defaults(run=cmd_data_build)
+  q = dsub.add_parser("stats", help="counts per split, category and source; joint histogram")
+  q.add_argument("dir")
+  q.add_argument("--png", default=None, help="write the joint-count histogram here")
+  q.set_defaults(run=cmd_data_stats)
+
+  p = sub.add_parser("train", help="train a model", description="Train (or resume) a model. "
+                     "Override any config field with --cfg.KEY=VALUE.")
+  p.add_argument("--config", required=True, help="config file, FILE[:ARG]")
+  p.add_argument("--workdir", required=True)
+  p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() "
+                 "first (multi-host)")
+  p.set_defaults(run=cmd_train, allow_unknown=True)
+
+  p = sub.add_parser("sweep", help="run a sweep of configs", description="Run every point of a "
+                     "sweep (FILE:SWEEP[@ARG]) under WORKDIR/NAME, resumably, then write a table.")
+  p.add_argument("sweep")
+  p.add_argument("--workdir", required=True)
+  p.add_argument("--parallel", type=int, default=1)
+  p.set_defaults(run=cmd_sweep, allow_unknown=True)
   return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
   parser = build_parser()
   try:
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown and not getattr(args, "allow_unknown", False):
+      parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+    args.unknown = unknown
     return int(args.run(args) or 0)
   except SystemExit as e:
     return int(e.code or 0) if not isinstance(e.code, str) else _fail(e.code)

@@ -44,6 +44,8 @@ from jaxskel.progress import Progress
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
   """dir: a dataset built by `jaxskel data build` (its resolution must equal model.grid).
+  channels: the input channels used, indices into (sdf, k1, k2, lsd, density); the model's
+  ``in_channels`` follows it (the channel ablations).
   batch_size: global batch.  max_joints: padding of the skeleton arrays.  mirror_prob:
   probability of the x-mirror random_map.  num_threads / prefetch: grain read threads and
   prefetch buffer.  train_split / val_split: split names.  val_limit: at most this many
@@ -58,6 +60,11 @@ class DataConfig:
   train_split: str = "train"
   val_split: str = "val"
   val_limit: int | None = None
+  channels: tuple[int, ...] = (0, 1, 2, 3, 4)
+
+  def __post_init__(self):
+    if not self.channels or any(not 0 <= c < 5 for c in self.channels):
+      raise ValueError(f"channels {self.channels}: indices into (sdf, k1, k2, lsd, density)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,6 +114,12 @@ class ExperimentConfig:
   optim: OptimConfig = OptimConfig()
   data: DataConfig = DataConfig()
   train: TrainConfig = TrainConfig()
+
+  def __post_init__(self):
+    # The network's input width is the number of selected channels, always.
+    if self.model.in_channels != len(self.data.channels):
+      object.__setattr__(self, "model", dataclasses.replace(
+          self.model, in_channels=len(self.data.channels)))
 
 
 # ---------------------------------------------------------------------------------------- state
@@ -188,7 +201,7 @@ def make_train_step(cfg: ExperimentConfig) -> Callable:
         state.params, state.batch_stats, batch, rng, cfg=cfg, train=True)
     updates, opt_state = opt.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    metrics = {"loss": loss, "grad_norm": optax.global_norm(grads), **parts}
+    metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), **parts}
     return TrainState(step=state.step + 1, params=params, batch_stats=new_stats,
                       opt_state=opt_state), metrics
 
@@ -269,6 +282,12 @@ class _RandomMap:
     return self.aug.random_map(example, rng)
 
 
+def select_channels(batch: dict, channels: tuple[int, ...]) -> dict:
+  if tuple(channels) == tuple(range(batch["volume"].shape[-1])):
+    return batch
+  return {**batch, "volume": batch["volume"][..., list(channels)]}
+
+
 def train_iterator(cfg: ExperimentConfig, start_step: int):
   """A prefetching iterator over this process's share of the global batches from `start_step`."""
   import grain
@@ -276,7 +295,9 @@ def train_iterator(cfg: ExperimentConfig, start_step: int):
   ds, _ = train_dataset(cfg)
   n, i = jax.process_count(), jax.process_index()
   per = cfg.data.batch_size // n
-  ds = ds[start_step:].map(lambda b: {k: v[i * per:(i + 1) * per] for k, v in b.items()})
+  channels = cfg.data.channels
+  ds = ds[start_step:].map(lambda b: select_channels(
+      {k: v[i * per:(i + 1) * per] for k, v in b.items()}, channels))
   it = ds.to_iter_dataset(grain.ReadOptions(num_threads=cfg.data.num_threads,
                                             prefetch_buffer_size=cfg.data.prefetch))
   return iter(it)
@@ -298,7 +319,7 @@ def val_batches(cfg: ExperimentConfig) -> list[dict]:
   if not out and n:  # fewer records than a batch: repeat them to fill one (loss is a mean)
     items = [source[i % n] for i in range(b)]
     out.append({k: np.stack([it[k] for it in items]) for k in items[0]})
-  return out
+  return [select_channels(b, cfg.data.channels) for b in out]
 
 
 # ------------------------------------------------------------------------------------- logging
@@ -399,28 +420,32 @@ def fit(cfg: ExperimentConfig, workdir: str, *, log: Callable[[str], None] | Non
       batch = shard_batch(next(it), mesh)
       state, metrics = train_step(state, batch)
       step += 1
-      if step % cfg.train.log_every == 0 or step == cfg.train.steps:
+      last = step == cfg.train.steps
+      log_now = step % cfg.train.log_every == 0 or last
+      eval_now = bool(val) and (step % cfg.train.eval_every == 0 or last)
+      save_now = step % cfg.train.checkpoint_every == 0 or last or eval_now
+      if log_now or save_now:
         m = jax.device_get(metrics)
-        if not np.isfinite(m["loss"]):
+        if not np.isfinite(m["loss"]):  # checked before anything is logged or saved
           raise JaxskelError(f"loss became {m['loss']} at step {step}; stopped. The last good "
                              f"checkpoint (step {ckpt.latest_step()}) is kept; lower "
                              "--cfg.optim.lr or enable --cfg.optim.grad_clip_norm")
+      if log_now:
         now = time.perf_counter()
         eps = (step - last_step) * cfg.data.batch_size / max(now - t_last, 1e-9)
         t_last, last_step = now, step
         writer.write(step, "train", {**m, "examples_per_second": eps})
         if bar:
-          bar.update(cfg.train.log_every if step % cfg.train.log_every == 0 else
-                     step - bar.done, extra=f"loss {float(m['loss']):.4f} {eps:.2f} ex/s")
+          bar.update(step - bar.done, extra=f"loss {float(m['loss']):.4f} {eps:.2f} ex/s")
       val_loss = None
-      if val and (step % cfg.train.eval_every == 0 or step == cfg.train.steps):
+      if eval_now:
         vals = [jax.device_get(eval_step(state, shard_batch(b, mesh))) for b in val]
         vm = {k: float(np.mean([v[k] for v in vals])) for k in vals[0]}
         writer.write(step, "val", vm)
         val_loss = vm["loss"]
         best = val_loss if best is None else min(best, val_loss)
         summary.setdefault("val_history", []).append((step, val_loss))
-      if step % cfg.train.checkpoint_every == 0 or step == cfg.train.steps or val_loss is not None:
+      if save_now:
         ckpt.save(step, jax.device_get(state), meta={
             "config": cfg_dict, "data_iterator": {"next_batch": step}, "step": step},
             metrics=None if val_loss is None else {"val_loss": val_loss})

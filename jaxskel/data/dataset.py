@@ -165,19 +165,15 @@ def procedural_items(n: int, seed: int, category: str | None = None) -> list[Ite
 
   out = []
   for i in range(n):
-    s = procedural_seed(seed, i)
+    s = procedural.derive_seed(seed, i)
 
     def load(s=s):
       ch = procedural.generate(s, category=category)
       return ch.mesh, ch.rig, {"category": ch.category}
 
-    out.append(Item(f"procedural_{i:06d}", f"procedural_{s}", category or "procedural",
+    out.append(Item(f"procedural_{s}", f"procedural_{s}", category or "procedural",
                     "procedural", load, {"seed": s}))
   return out
-
-
-def procedural_seed(seed: int, i: int) -> int:
-  return int(np.random.default_rng([seed, i]).integers(0, 2**31 - 1))
 
 
 def makehuman_items(n: int, seed: int, rig: str | None = None) -> list[Item]:

@@ -1,0 +1,144 @@
+"""Training end to end on a tiny dataset: loss goes down, kill/resume is bit-identical,
+2 devices match 1, NaN stops cleanly, sweeps run and tabulate."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from jaxskel import config, train
+from jaxskel.checkpoint import Checkpointer
+from jaxskel.errors import JaxskelError
+from tests.train_fixtures import RESOLUTION, build_tiny
+
+ROOT = Path(__file__).resolve().parents[1]
+CPU = str(ROOT / "experiments" / "configs" / "cpu.py")
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+  return build_tiny(tmp_path_factory.mktemp("data") / "tiny")
+
+
+def overrides(data_dir, **extra):
+  base = {"data.dir": data_dir, "model.grid": RESOLUTION, "model.encoder_features": (4, 6, 8),
+          "model.stem_features": 4, "data.batch_size": 2, "data.num_threads": 1,
+          "train.log_every": 1, "optim.warmup_steps": 0, "optim.schedule": "constant"}
+  base.update(extra)
+  return [f"--cfg.{k}={v!r}" for k, v in base.items()]
+
+
+def final_params(workdir, cfg):
+  with Checkpointer(os.path.join(workdir, "checkpoints")) as c:
+    state, meta, step = c.restore(train.abstract_state(cfg=cfg))
+  return state, step
+
+
+def test_training_lowers_validation_loss(tiny, tmp_path):
+  cfg = config.load_config(f"{CPU}:runlocal", overrides(
+      tiny, **{"train.steps": 30, "train.eval_every": 10, "train.checkpoint_every": 10,
+               "optim.lr": 3e-3}))
+  summary = train.fit(cfg, str(tmp_path), progress=False, log=lambda m: None)
+  rows = train.read_metrics(str(tmp_path))
+  val = [r for r in rows if r["split"] == "val"]
+  assert [r["step"] for r in val] == [10, 20, 30]
+  assert val[-1]["loss"] < val[0]["loss"]
+  assert all({"step", "split", "loss"} <= set(r) for r in rows)
+  assert summary["best_val_loss"] == min(r["loss"] for r in val)
+  assert list((tmp_path / "tensorboard").iterdir())
+
+
+def test_kill_and_resume_is_bit_identical(tiny, tmp_path):
+  args = overrides(tiny, **{"train.steps": 6, "train.eval_every": 100,
+                            "train.checkpoint_every": 2, "model.dropout": 0.2})
+  cfg = config.load_config(f"{CPU}:runlocal", args)
+  whole = tmp_path / "whole"
+  train.fit(cfg, str(whole), progress=False, log=lambda m: None)
+  # The same run, killed with SIGKILL once a checkpoint exists, then rerun to the end.
+  killed = tmp_path / "killed"
+  cmd = [sys.executable, "-m", "jaxskel", "train", "--config", f"{CPU}:runlocal", "--workdir",
+         str(killed), *args]
+  proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+  deadline = time.time() + 600
+  ckdir = killed / "checkpoints"
+  while time.time() < deadline and proc.poll() is None:
+    steps = [p.name for p in ckdir.iterdir() if p.name.isdigit()] if ckdir.exists() else []
+    if steps:
+      break
+    time.sleep(0.2)
+  assert proc.poll() is None, "training ended before it could be killed"
+  proc.send_signal(signal.SIGKILL)
+  proc.wait()
+  train.fit(cfg, str(killed), progress=False, log=lambda m: None)
+  a, sa = final_params(str(whole), cfg)
+  b, sb = final_params(str(killed), cfg)
+  assert sa == sb == 6
+  for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  # The resumed run's log has each step once.
+  steps = [r["step"] for r in train.read_metrics(str(killed)) if r["split"] == "train"]
+  assert steps == sorted(set(steps)) and steps[-1] == 6
+
+
+def test_two_devices_match_one(tiny, tmp_path):
+  script = (
+      "import sys, json, numpy as np, jax\n"
+      "from jaxskel import config, train\n"
+      f"cfg = config.load_config({CPU + ':runlocal'!r}, {overrides(tiny, **{'train.steps': 3, 'train.eval_every': 100, 'train.checkpoint_every': 100, 'model.dropout': 0.0})!r})\n"
+      "s = train.fit(cfg, sys.argv[1], progress=False, log=lambda m: None)\n"
+      "leaves = [np.asarray(x).tolist() for x in jax.tree_util.tree_leaves(jax.device_get(s['state'].params))]\n"
+      "json.dump({'devices': jax.device_count(), 'params': leaves}, open(sys.argv[2], 'w'))\n")
+  results = []
+  for n in (1, 2):
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
+    out = tmp_path / f"p{n}.json"
+    subprocess.run([sys.executable, "-c", script, str(tmp_path / f"w{n}"), str(out)], check=True,
+                   env=env, cwd=ROOT, timeout=900)
+    results.append(json.loads(out.read_text()))
+  assert results[0]["devices"] == 1 and results[1]["devices"] == 2
+  for x, y in zip(results[0]["params"], results[1]["params"]):
+    np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=2e-4, atol=2e-5)
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny, tmp_path):
+  cfg = config.load_config(f"{CPU}:runlocal", overrides(
+      tiny, **{"train.steps": 8, "train.eval_every": 100, "train.checkpoint_every": 1,
+               "optim.lr": 1e30, "optim.grad_clip_norm": None}))
+  with pytest.raises(JaxskelError, match="loss became nan|loss became inf") as err:
+    train.fit(cfg, str(tmp_path), progress=False, log=lambda m: None)
+  assert "last good checkpoint" in str(err.value)
+  with Checkpointer(tmp_path / "checkpoints") as c:
+    restored = c.restore(train.abstract_state(cfg=cfg))
+  assert restored is not None
+  for leaf in jax.tree_util.tree_leaves(restored[0]):
+    assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+@pytest.mark.parametrize("sweep", ["modules", "channels", "control"])
+def test_ablation_sweeps_run_in_runlocal_form(tiny, tmp_path, sweep):
+  """Every point of the paper's supplementary ablations trains (2 steps) and is tabulated."""
+  from jaxskel import sweep as sweep_lib
+
+  spec = f"{ROOT / 'experiments' / 'configs' / 'ablations.py'}:{sweep}@runlocal"
+  extra = overrides(tiny, **{"train.steps": 2, "train.eval_every": 2,
+                             "train.checkpoint_every": 2, "data.val_limit": 2})
+  table = sweep_lib.run_sweep(spec, str(tmp_path), extra_overrides=extra, log=lambda m: None)
+  _, _, points = config.load_sweep(spec)
+  lines = [l for l in table.splitlines() if l.startswith("| 0")]
+  assert len(lines) == len(points)
+  assert (tmp_path / "results.csv").exists()
+  for i, p in enumerate(points):
+    rows = train.read_metrics(str(tmp_path / sweep_lib.point_name(i, p)))
+    assert [r["step"] for r in rows if r["split"] == "val"] == [2]
+  # Rerunning finds every point done and only rewrites the table.
+  again = sweep_lib.run_sweep(spec, str(tmp_path), extra_overrides=extra, log=lambda m: None)
+  assert again == table
