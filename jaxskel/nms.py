@@ -1,0 +1,78 @@
+"""Soft non-maximum suppression on a joint probability volume (the paper's procedure), jittable.
+
+Take the voxel with the highest probability, emit a joint there, multiply the map by
+``1 - exp(-|x - x_joint|² / 2σ²)`` (an isotropic Gaussian decay centred on it, σ = 4.5 voxels in
+the paper; the authors' code used 15), and repeat until no voxel exceeds the threshold
+(t = 0.013).  `soft_nms` runs a fixed maximum number of iterations under `jax.lax.while_loop`
+and returns positions, scores and a validity mask; `soft_nms_numpy` is the plain loop it is
+tested against.  Ties are broken by the lowest flat index (x-major), in both.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class NMSConfig:
+  """sigma: decay standard deviation in voxels.  threshold: stop below this probability.
+  max_joints: fixed output size (the loop stops early when the map is exhausted)."""
+
+  sigma: float = 4.5
+  threshold: float = 0.013
+  max_joints: int = 256
+
+
+def soft_nms(prob: Array, *, cfg: NMSConfig = NMSConfig()) -> tuple[Array, Array, Array]:
+  """prob (X, Y, Z) → (positions (M, 3) int32 voxel indices, scores (M,), valid (M,) bool)."""
+  prob = jnp.asarray(prob, jnp.float32)
+  shape = prob.shape
+  axes = [jnp.arange(n, dtype=jnp.float32) for n in shape]
+  inv = 1.0 / (2.0 * cfg.sigma ** 2)
+  m = cfg.max_joints
+
+  def cond(carry):
+    i, p, _, _, _ = carry
+    return (i < m) & (jnp.max(p) > cfg.threshold)
+
+  def body(carry):
+    i, p, pos, score, valid = carry
+    flat = jnp.argmax(p)
+    idx = jnp.stack(jnp.unravel_index(flat, shape)).astype(jnp.int32)
+    s = p.reshape(-1)[flat]
+    c = idx.astype(jnp.float32)
+    # The Gaussian is separable: exp(-(dx² + dy² + dz²)/2σ²) = gx ⊗ gy ⊗ gz.
+    gx, gy, gz = (jnp.exp(-(a - ci) ** 2 * inv) for a, ci in zip(axes, c))
+    decay = 1.0 - gx[:, None, None] * gy[None, :, None] * gz[None, None, :]
+    return (i + 1, p * decay, pos.at[i].set(idx), score.at[i].set(s), valid.at[i].set(True))
+
+  init = (jnp.int32(0), prob, jnp.zeros((m, 3), jnp.int32), jnp.zeros((m,), jnp.float32),
+          jnp.zeros((m,), bool))
+  _, _, pos, score, valid = jax.lax.while_loop(cond, body, init)
+  return pos, score, valid
+
+
+soft_nms_jit = jax.jit(soft_nms, static_argnames=("cfg",))
+
+
+def soft_nms_numpy(prob: np.ndarray, *, cfg: NMSConfig = NMSConfig()
+                   ) -> tuple[np.ndarray, np.ndarray]:
+  """The reference loop: (positions (K, 3), scores (K,)) for the K joints found."""
+  p = np.asarray(prob, np.float32).copy()
+  axes = [np.arange(n, dtype=np.float32) for n in p.shape]
+  pos, scores = [], []
+  inv = np.float32(1.0 / (2.0 * cfg.sigma ** 2))
+  while len(pos) < cfg.max_joints and p.max() > cfg.threshold:
+    flat = int(np.argmax(p))
+    idx = np.array(np.unravel_index(flat, p.shape))
+    pos.append(idx)
+    scores.append(p.reshape(-1)[flat])
+    gx, gy, gz = (np.exp(-(a - np.float32(c)) ** 2 * inv) for a, c in zip(axes, idx))
+    p = p * (np.float32(1.0) - gx[:, None, None] * gy[None, :, None] * gz[None, None, :])
+  return np.asarray(pos, np.int64).reshape(-1, 3), np.asarray(scores, np.float32)

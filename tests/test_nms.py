@@ -1,0 +1,42 @@
+"""Jittable soft-NMS against the plain NumPy loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.ndimage import gaussian_filter
+
+from jaxskel import nms
+from jaxskel.nms import NMSConfig
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_matches_numpy_on_random_maps(seed):
+  rng = np.random.default_rng(seed)
+  shape = tuple(rng.integers(8, 20, size=3))
+  prob = gaussian_filter(rng.uniform(size=shape), 1.5)
+  prob = (prob - prob.min()) / (prob.max() - prob.min()) * rng.uniform(0.2, 1.0)
+  cfg = NMSConfig(sigma=float(rng.uniform(1.5, 5.0)), threshold=float(rng.uniform(0.03, 0.15)),
+                  max_joints=64)
+  ref_pos, ref_score = nms.soft_nms_numpy(prob, cfg=cfg)
+  pos, score, valid = nms.soft_nms_jit(prob, cfg=cfg)
+  k = int(valid.sum())
+  assert k == len(ref_pos) > 0
+  assert not np.any(np.asarray(valid)[k:])
+  np.testing.assert_array_equal(np.asarray(pos)[:k], ref_pos)
+  np.testing.assert_allclose(np.asarray(score)[:k], ref_score, rtol=1e-5)
+
+
+def test_known_peaks_and_stopping():
+  prob = np.zeros((20, 20, 20), np.float32)
+  prob[3, 4, 5], prob[15, 15, 15], prob[3, 5, 5] = 0.9, 0.5, 0.8
+  pos, score, valid = nms.soft_nms_jit(prob, cfg=NMSConfig(sigma=2.0, threshold=0.1))
+  got = np.asarray(pos)[np.asarray(valid)].tolist()
+  # (3, 5, 5) sits next to the strongest peak and is suppressed to 0.8·(1 - e^{-1/8}) < 0.1.
+  assert got == [[3, 4, 5], [15, 15, 15]]
+  np.testing.assert_allclose(np.asarray(score)[:2], [0.9, 0.5])
+  empty = nms.soft_nms_jit(np.full((5, 5, 5), 0.01, np.float32), cfg=NMSConfig())
+  assert not np.any(np.asarray(empty[2]))
+  capped = nms.soft_nms_jit(np.random.default_rng(0).uniform(0.5, 1, (10, 10, 10)),
+                            cfg=NMSConfig(sigma=0.5, max_joints=7))
+  assert int(np.asarray(capped[2]).sum()) == 7
