@@ -214,24 +214,80 @@ def cmd_show(args) -> int:
   return 0
 
 
+def default_model_path() -> str | None:
+  """The model shipped inside the package, when this version has one."""
+  path = os.path.join(os.path.dirname(__file__), "assets", "default_model")
+  return path if os.path.exists(os.path.join(path, "model.json")) else None
+
+
 def cmd_predict(args) -> int:
   from jaxskel import features, plotting
+  from jaxskel import predict as predict_lib
   from jaxskel.io import meshes
 
+  model_path = args.checkpoint or default_model_path()
+  if model_path is None:
+    # No trained model ships yet: report the mesh and its features, say what is missing.
+    for path in args.meshes:
+      mesh = meshes.load_mesh(path, cfg=_load_cfg(args))
+      stats = _mesh_stats(mesh.vertices, mesh.faces)
+      print(f"{path}: {stats['vertices']} vertices, {stats['faces']} faces, "
+            f"{stats['components']} components, "
+            f"{'watertight' if stats['watertight'] else 'not watertight'}")
+      cfg = features.FeatureConfig(resolution=args.resolution or 88)
+      volume = _warn_features(lambda: features.extract(mesh.vertices, mesh.faces, cfg=cfg,
+                                                       path=path))
+      print(plotting.summary(volume))
+    print("jaxskel: no trained model ships with this version yet, so no skeleton was predicted "
+          f"and {args.output} was not written; pass --checkpoint WORKDIR to use a model you "
+          "trained with `jaxskel train`.", file=sys.stderr)
+    return 0
+  model = predict_lib.load_model(model_path)
+  many = len(args.meshes) > 1
+  if many:
+    if os.path.splitext(args.output)[1]:
+      raise JaxskelError(f"{len(args.meshes)} meshes: -o must be a folder (got {args.output})")
+    os.makedirs(args.output, exist_ok=True)
+  ext = "." + args.format.lstrip(".")
+  from jaxskel.progress import Progress
+
+  bar = Progress(len(args.meshes), "predicting", unit="meshes") if many else None
   for path in args.meshes:
     mesh = meshes.load_mesh(path, cfg=_load_cfg(args))
-    stats = _mesh_stats(mesh.vertices, mesh.faces)
-    print(f"{path}: {stats['vertices']} vertices, {stats['faces']} faces, "
-          f"{stats['components']} components, "
-          f"{'watertight' if stats['watertight'] else 'not watertight'}")
-    cfg = features.FeatureConfig(resolution=args.resolution)
+    cfg = features.FeatureConfig(resolution=model.grid)
     volume = _warn_features(lambda: features.extract(mesh.vertices, mesh.faces, cfg=cfg,
                                                      path=path))
-    print(plotting.summary(volume))
-  print("jaxskel: no trained model ships with this version yet, so no skeleton was predicted "
-        f"and {args.output} was not written (the model arrives with the training issues).",
-        file=sys.stderr)
+    result = predict_lib.predict(mesh, model=model, control=args.control, volume=volume)
+    out = (os.path.join(args.output, os.path.splitext(os.path.basename(path))[0] + ext)
+           if many else args.output)
+    write_skeleton_output(out, mesh.vertices, mesh.faces, result.skeleton)
+    if args.save_volumes:
+      vol_out = (os.path.join(args.output, os.path.splitext(os.path.basename(path))[0] +
+                              "_volumes.npz") if many else args.save_volumes)
+      save_prediction_volumes(vol_out, result)
+    sk = result.skeleton
+    line = (f"{path}: {sk.num_joints} joints (granularity {result.control:g}"
+            f"{', symmetric' if result.plane is not None else ''}) -> {out}")
+    if bar:
+      bar.update(extra=os.path.basename(path))
+    print(line)
+  if bar:
+    bar.close()
   return 0
+
+
+def save_prediction_volumes(path: str, result) -> None:
+  from jaxskel.io import atomic
+
+  with atomic.atomic_path(path) as tmp:
+    with open(tmp, "wb") as f:
+      np.savez_compressed(f, joint_prob=result.joint_prob.astype(np.float32),
+                          bone_prob=result.bone_prob.astype(np.float32),
+                          mask=result.volume.mask, channels=result.volume.channels,
+                          origin=result.volume.origin, voxel_size=result.volume.voxel_size,
+                          scale=result.volume.scale, translation=result.volume.translation,
+                          joints=result.volume.input_to_index(result.skeleton.joints),
+                          parents=result.skeleton.parents)
 
 
 def cmd_data(args) -> int:
@@ -399,7 +455,15 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("meshes", nargs="+", metavar="MESH")
   p.add_argument("-o", "--output", required=True, help="output .glb, .json, .txt or .bvh "
                  "(or a folder for several meshes)")
-  p.add_argument("--resolution", type=int, default=88)
+  p.add_argument("--checkpoint", default=None, help="a training workdir, its checkpoints folder "
+                 "or an exported model (default: the model shipped with jaxskel)")
+  p.add_argument("--control", type=float, default=None, help="granularity in [0, 1] (default "
+                 "0.02): larger values give coarser skeletons")
+  p.add_argument("--format", default="glb", help="output format for several meshes "
+                 "(glb, json, txt, bvh)")
+  p.add_argument("--save-volumes", default=None, metavar="X.npz", help="also keep the joint "
+                 "and bone probability maps and the input channels")
+  p.add_argument("--resolution", type=int, default=None, help=argparse.SUPPRESS)
   p.set_defaults(run=cmd_predict)
 
   p = sub.add_parser("data", help="make and build training data",

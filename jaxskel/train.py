@@ -58,7 +58,7 @@ class DataConfig:
   num_threads: int = 2
   prefetch: int = 4
   train_split: str = "train"
-  val_split: str = "val"
+  val_split: str = "val"  # "none": no validation
   val_limit: int | None = None
   channels: tuple[int, ...] = (0, 1, 2, 3, 4)
 
@@ -306,10 +306,9 @@ def train_iterator(cfg: ExperimentConfig, start_step: int):
 def val_batches(cfg: ExperimentConfig) -> list[dict]:
   from jaxskel.data.dataset import SkeletonSource
 
-  try:
-    source = SkeletonSource(cfg.data.dir, cfg.data.val_split, max_joints=cfg.data.max_joints)
-  except Exception:
+  if cfg.data.val_split in ("", "none"):
     return []
+  source = SkeletonSource(cfg.data.dir, cfg.data.val_split, max_joints=cfg.data.max_joints)
   n = len(source) if cfg.data.val_limit is None else min(len(source), cfg.data.val_limit)
   b = cfg.data.batch_size
   out = []

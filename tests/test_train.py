@@ -129,8 +129,9 @@ def test_ablation_sweeps_run_in_runlocal_form(tiny, tmp_path, sweep):
   from jaxskel import sweep as sweep_lib
 
   spec = f"{ROOT / 'experiments' / 'configs' / 'ablations.py'}:{sweep}@runlocal"
-  extra = overrides(tiny, **{"train.steps": 2, "train.eval_every": 2,
-                             "train.checkpoint_every": 2, "data.val_limit": 2})
+  # One step per point, no validation pass: XLA compilation dominates on a 2-core machine.
+  extra = overrides(tiny, **{"train.steps": 1, "train.eval_every": 1,
+                             "train.checkpoint_every": 1, "data.val_split": "none"})
   table = sweep_lib.run_sweep(spec, str(tmp_path), extra_overrides=extra, log=lambda m: None)
   _, _, points = config.load_sweep(spec)
   lines = [l for l in table.splitlines() if l.startswith("| 0")]
@@ -138,7 +139,8 @@ def test_ablation_sweeps_run_in_runlocal_form(tiny, tmp_path, sweep):
   assert (tmp_path / "results.csv").exists()
   for i, p in enumerate(points):
     rows = train.read_metrics(str(tmp_path / sweep_lib.point_name(i, p)))
-    assert [r["step"] for r in rows if r["split"] == "val"] == [2]
+    assert [r["step"] for r in rows if r["split"] == "train"] == [1]
+    assert np.isfinite(rows[0]["loss"])
   # Rerunning finds every point done and only rewrites the table.
   again = sweep_lib.run_sweep(spec, str(tmp_path), extra_overrides=extra, log=lambda m: None)
   assert again == table

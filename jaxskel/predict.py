@@ -1,0 +1,205 @@
+"""Mesh → skeleton: features, the network, symmetry averaging, soft-NMS, host MST.
+
+    model = load_model("WORKDIR")                      # a training workdir or checkpoints dir
+    result = predict(mesh, model=model, control=0.02)
+    result.skeleton                                    # in the input mesh's coordinates
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import warnings
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxskel import model as model_lib
+from jaxskel import nms, skeleton, symmetry
+from jaxskel.errors import InputError, JaxskelError
+from jaxskel.io.meshes import Mesh
+from jaxskel.io.rig import Skeleton
+
+DEFAULT_CONTROL = 0.02
+
+
+@dataclasses.dataclass(frozen=True)
+class PredictConfig:
+  """control: default granularity (the paper: 0.02).  use_symmetry: average the maps across a
+  detected bilateral plane.  mirror_tolerance: voxels within which reflected joints pair up."""
+
+  control: float = DEFAULT_CONTROL
+  use_symmetry: bool = True
+  nms: nms.NMSConfig = nms.NMSConfig()
+  mst: skeleton.MSTConfig = skeleton.MSTConfig()
+  symmetry_cfg: symmetry.SymmetryConfig = symmetry.SymmetryConfig()
+  mirror_tolerance: float = 1.5
+
+
+@dataclasses.dataclass(frozen=True)
+class LoadedModel:
+  params: Any
+  batch_stats: Any
+  cfg: model_lib.ModelConfig
+  channels: tuple[int, ...]
+  source: str
+
+  @property
+  def grid(self) -> int:
+    return self.cfg.grid
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Prediction:
+  skeleton: Skeleton
+  joint_prob: np.ndarray
+  bone_prob: np.ndarray
+  volume: Any  # FeatureVolume
+  plane: symmetry.Plane | None
+  control: float
+
+
+def load_model(path: str | os.PathLike, *, step: int | None = None) -> LoadedModel:
+  """A trained model from a training workdir, its checkpoints folder, or an exported model
+  folder (``model.json`` + ``params/``, as shipped inside the package)."""
+  from jaxskel import checkpoint, config, train
+
+  path = os.fspath(path)
+  if os.path.exists(os.path.join(path, "model.json")):
+    return load_exported(path)
+  ck = os.path.join(path, "checkpoints") if os.path.isdir(os.path.join(path, "checkpoints")) \
+      else path
+  if not os.path.isdir(ck):
+    raise InputError(path, "no checkpoints here (expected a training workdir or an exported "
+                     "model folder)")
+  with checkpoint.Checkpointer(ck) as c:
+    s = step if step is not None else (c.best_step() or c.latest_step())
+    if s is None:
+      raise InputError(path, "no complete checkpoint")
+    meta = c.restore_meta(s)
+    if not meta or "config" not in meta:
+      raise InputError(path, f"checkpoint {s} has no config")
+    cfg = config.from_dict(train.ExperimentConfig, meta["config"])
+    restored = c.restore(train.abstract_state(cfg=cfg), step=s)
+  if restored is None:
+    raise InputError(path, f"checkpoint {s} cannot be loaded")
+  state = restored[0]
+  return LoadedModel(state.params, state.batch_stats, cfg.model, tuple(cfg.data.channels),
+                     f"{ck}@{s}")
+
+
+def export_model(model: LoadedModel, out_dir: str | os.PathLike, *, card: dict) -> None:
+  """Writes params + batch statistics (orbax) with model.json (config and data card)."""
+  import json
+
+  from jaxskel import checkpoint, config
+  from jaxskel.io import atomic
+
+  out_dir = os.fspath(out_dir)
+  os.makedirs(out_dir, exist_ok=True)
+  tree = {"params": jax.device_get(model.params), "batch_stats": jax.device_get(model.batch_stats)}
+  checkpoint.save_params(os.path.join(out_dir, "params"), tree)
+  atomic.write_text(os.path.join(out_dir, "model.json"), json.dumps(
+      {"format": "jaxskel-model/1", "model": config.to_dict(model.cfg),
+       "channels": list(model.channels), "card": card}, indent=1))
+
+
+def load_exported(path: str) -> LoadedModel:
+  import json
+
+  from jaxskel import checkpoint, config
+
+  meta = json.load(open(os.path.join(path, "model.json")))
+  if meta.get("format") != "jaxskel-model/1":
+    raise InputError(path, "not a jaxskel model folder")
+  mcfg = config.from_dict(model_lib.ModelConfig, meta["model"])
+  abstract = jax.eval_shape(lambda k: dict(zip(("params", "batch_stats"),
+                                               model_lib.init(k, cfg=mcfg))), jax.random.key(0))
+  tree = checkpoint.load_params(os.path.join(path, "params"), abstract)
+  return LoadedModel(tree["params"], tree["batch_stats"], mcfg, tuple(meta["channels"]), path)
+
+
+def _forward_fn(cfg: model_lib.ModelConfig):
+  def f(params, stats, volume, control):
+    outs, _ = model_lib.apply(params, stats, volume, control, train=False, rng=None, cfg=cfg)
+    joint, bone = outs[-1]
+    return jax.nn.sigmoid(joint[0]), jax.nn.sigmoid(bone[0])
+
+  return jax.jit(f)
+
+
+def probability_maps(model: LoadedModel, volume, control: float) -> tuple[np.ndarray, np.ndarray]:
+  x = np.moveaxis(volume.channels[list(model.channels)], 0, -1)[None].astype(np.float32)
+  jp, bp = _forward_fn(model.cfg)(model.params, model.batch_stats, jnp.asarray(x),
+                                  jnp.asarray([control], jnp.float32))
+  return np.asarray(jp), np.asarray(bp)
+
+
+def pair_mirrored(joints_vox: np.ndarray, plane_vox: symmetry.Plane | None, tol: float
+                  ) -> np.ndarray | None:
+  if plane_vox is None:
+    return None
+  refl = plane_vox.reflect(joints_vox)
+  d = np.linalg.norm(refl[:, None] - joints_vox[None], axis=-1)
+  mirror = np.full(len(joints_vox), -1)
+  for j in np.argsort(d.min(1)):
+    k = int(np.argmin(d[j]))
+    if d[j, k] <= tol and mirror[j] < 0 and mirror[k] < 0:
+      mirror[j], mirror[k] = k, j
+  return mirror
+
+
+def skeleton_from_maps(joint_prob: np.ndarray, bone_prob: np.ndarray, volume, *,
+                       centroid_input: np.ndarray, plane: symmetry.Plane | None,
+                       cfg: PredictConfig = PredictConfig()) -> Skeleton:
+  """Soft-NMS on the joint map (masked to the shape), then the MST; joints in input coords."""
+  plane_vox = None
+  if plane is not None:
+    # normalised plane → voxel coordinates: x_n = origin + h · i.
+    plane_vox = symmetry.Plane(plane.normal, (plane.offset - plane.normal @ volume.origin)
+                               / volume.voxel_size, plane.score)
+  masked = joint_prob * volume.mask
+  pos, score, valid = nms.soft_nms_jit(masked, cfg=cfg.nms)
+  pos, score = np.asarray(pos)[np.asarray(valid)], np.asarray(score)[np.asarray(valid)]
+  if len(pos) == 0:
+    warnings.warn("no voxel of the joint map exceeds the NMS threshold "
+                  f"{cfg.nms.threshold}: returning a one-joint skeleton at the centroid")
+    return Skeleton(centroid_input[None], [-1], ("root",), np.zeros(1))
+  joints_vox = pos.astype(np.float64)
+  mirror = pair_mirrored(joints_vox, plane_vox, cfg.mirror_tolerance)
+  centroid_vox = volume.input_to_index(centroid_input[None])[0]
+  parents, root = skeleton.build_tree(joints_vox, bone_prob, volume.mask, centroid=centroid_vox,
+                                      mirror=mirror, cfg=cfg.mst,
+                                      plane=None if plane_vox is None else (plane_vox.normal,
+                                                                            plane_vox.offset))
+  names = tuple("root" if j == root else f"joint_{j}" for j in range(len(joints_vox)))
+  return Skeleton(volume.index_to_input(joints_vox), parents, names, score)
+
+
+def predict(mesh: Mesh, *, model: LoadedModel, control: float | None = None,
+            cfg: PredictConfig = PredictConfig(), volume=None) -> Prediction:
+  """Predicts the skeleton of `mesh` (any coordinates; the result is in the same ones)."""
+  from jaxskel import features
+
+  if volume is None:
+    volume = features.extract(mesh.vertices, mesh.faces,
+                              cfg=features.FeatureConfig(resolution=model.grid))
+  if volume.resolution != model.grid:
+    raise JaxskelError(f"feature grid {volume.resolution} differs from the model's {model.grid}")
+  c = cfg.control if control is None else float(control)
+  if not 0.0 <= c <= 1.0:
+    raise JaxskelError(f"granularity {c} outside [0, 1]")
+  jp, bp = probability_maps(model, volume, c)
+  plane = None
+  if cfg.use_symmetry:
+    normalised = volume.transform.apply(mesh.vertices)
+    plane = symmetry.detect(normalised, mesh.faces, cfg=cfg.symmetry_cfg)
+    if plane is not None:
+      pv = symmetry.Plane(plane.normal, (plane.offset - plane.normal @ volume.origin)
+                          / volume.voxel_size, plane.score)
+      jp, bp = symmetry.symmetrize_volume(jp, pv), symmetry.symmetrize_volume(bp, pv)
+  sk = skeleton_from_maps(jp, bp, volume, centroid_input=mesh.vertices.mean(0), plane=plane,
+                          cfg=cfg)
+  return Prediction(sk, jp, bp, volume, plane, c)
