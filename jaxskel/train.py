@@ -259,6 +259,11 @@ def train_dataset(cfg: ExperimentConfig):
 
   from jaxskel.data.dataset import SkeletonSource
 
+  if not os.path.exists(os.path.join(cfg.data.dir, "manifest.json")):
+    raise JaxskelError(
+        f"no dataset at {cfg.data.dir!r}; build one first, e.g. `jaxskel data build --source "
+        f"procedural -n 16 --resolution {cfg.model.grid} --augment 1 --out {cfg.data.dir}`, or "
+        "point --cfg.data.dir at yours")
   source = SkeletonSource(cfg.data.dir, cfg.data.train_split, max_joints=cfg.data.max_joints)
   if source.resolution != cfg.model.grid:
     raise JaxskelError(f"{cfg.data.dir}: dataset resolution {source.resolution} differs from "
