@@ -360,6 +360,21 @@ def cmd_data_stats(args) -> int:
   return 0
 
 
+def cmd_data_gallery(args) -> int:
+  from jaxskel import render
+  from jaxskel.data import procedural
+
+  chars = [procedural.generate(args.seed + i, category=c)
+           for i, c in enumerate(procedural.CATEGORIES)]
+  if args.makehuman:
+    from jaxskel.data import makehuman
+
+    chars.append(makehuman.generate(args.seed, rig="game_engine"))
+  render.gallery(chars, args.output, title="jaxskel training characters: one per category")
+  print(f"wrote {args.output} ({len(chars)} characters)")
+  return 0
+
+
 def _overrides(args) -> list[str]:
   bad = [a for a in args.unknown if not a.startswith("--cfg.")]
   if bad:
@@ -497,6 +512,12 @@ def build_parser() -> argparse.ArgumentParser:
   q.add_argument("--augment", type=int, default=5, help="variants per training character")
   q.add_argument("--max-joints", type=int, default=192)
   q.set_defaults(run=cmd_data_build)
+  q = dsub.add_parser("gallery", help="a PNG with one procedural character per category")
+  q.add_argument("-o", "--output", required=True, help="output .png")
+  q.add_argument("--seed", type=int, default=0)
+  q.add_argument("--makehuman", action="store_true", help="add a MakeHuman body (downloads the "
+                 "anny wheel once)")
+  q.set_defaults(run=cmd_data_gallery)
   q = dsub.add_parser("stats", help="counts per split, category and source; joint histogram")
   q.add_argument("dir")
   q.add_argument("--png", default=None, help="write the joint-count histogram here")
