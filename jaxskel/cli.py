@@ -375,6 +375,56 @@ def cmd_data_gallery(args) -> int:
   return 0
 
 
+def cmd_evaluate(args) -> int:
+  import csv
+  import io
+
+  from jaxskel import metrics
+  from jaxskel.io import atomic, export, meshes, rig
+
+  data = args.data
+  objs = sorted(p for p in os.listdir(data) if p.endswith(".obj"))
+  pairs = [(os.path.join(data, o), os.path.join(data, o[:-4] + "_rig.txt")) for o in objs]
+  pairs = [(o, r) for o, r in pairs if os.path.exists(r)]
+  if not pairs:
+    raise InputError(data, "no NAME.obj with NAME_rig.txt beside it")
+  model = None
+  if args.checkpoint:
+    from jaxskel import predict as predict_lib
+
+    model = predict_lib.load_model(args.checkpoint)
+  rows = []
+  from jaxskel.progress import Progress
+
+  bar = Progress(len(pairs), "evaluating", unit="characters")
+  for obj, rig_path in pairs:
+    name = os.path.basename(obj)[:-4]
+    mesh = meshes.load_mesh(obj, cfg=_load_cfg(args))
+    ref = rig.read_rig_info(rig_path).skeleton
+    if model is not None:
+      from jaxskel import predict as predict_lib
+
+      pred = _warn_features(lambda: predict_lib.predict(mesh, model=model,
+                                                        control=args.control)).skeleton
+    else:
+      path = os.path.join(args.pred, name + ".json")
+      if not os.path.exists(path):
+        raise InputError(path, f"no prediction for {name}")
+      pred = export.read_skeleton_json(path)
+    m = metrics.evaluate(pred, ref, mesh)
+    rows.append({"name": name, **{k: round(v, 4) for k, v in m.items()}})
+    bar.update(extra=name)
+  bar.close()
+  buf = io.StringIO()
+  w = csv.DictWriter(buf, fieldnames=["name", *metrics.COLUMNS])
+  w.writeheader()
+  w.writerows(rows)
+  atomic.write_text(args.output, buf.getvalue())
+  print(metrics.mean_table(rows, label=args.label or (args.checkpoint or args.pred)))
+  print(f"wrote {args.output}")
+  return 0
+
+
 def _overrides(args) -> list[str]:
   bad = [a for a in args.unknown if not a.startswith("--cfg.")]
   if bad:
@@ -522,6 +572,18 @@ def build_parser() -> argparse.ArgumentParser:
   q.add_argument("dir")
   q.add_argument("--png", default=None, help="write the joint-count histogram here")
   q.set_defaults(run=cmd_data_stats)
+
+  p = sub.add_parser("evaluate", parents=[common], help="compare predicted and reference "
+                     "skeletons (the paper's metrics)", description="Evaluate every NAME.obj + "
+                     "NAME_rig.txt in --data against predictions (a model or NAME.json files).")
+  p.add_argument("--data", required=True, help="folder of NAME.obj + NAME_rig.txt")
+  g = p.add_mutually_exclusive_group(required=True)
+  g.add_argument("--checkpoint", help="predict with this model")
+  g.add_argument("--pred", help="folder of NAME.json predictions")
+  p.add_argument("--control", type=float, default=None)
+  p.add_argument("--label", default=None, help="row label of the printed table")
+  p.add_argument("-o", "--output", required=True, help="per-model CSV")
+  p.set_defaults(run=cmd_evaluate)
 
   p = sub.add_parser("train", help="train a model", description="Train (or resume) a model. "
                      "Override any config field with --cfg.KEY=VALUE.")
