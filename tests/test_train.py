@@ -123,7 +123,11 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny, tmp_path):
     assert np.all(np.isfinite(np.asarray(leaf)))
 
 
-@pytest.mark.parametrize("sweep", ["modules", "channels", "control"])
+@pytest.mark.parametrize("sweep", [
+    "control",
+    # 4 and 5 more compilations of the network: run with `pytest -m slow`.
+    pytest.param("modules", marks=pytest.mark.slow),
+    pytest.param("channels", marks=pytest.mark.slow)])
 def test_ablation_sweeps_run_in_runlocal_form(tiny, tmp_path, sweep):
   """Every point of the paper's supplementary ablations trains (2 steps) and is tabulated."""
   from jaxskel import sweep as sweep_lib
