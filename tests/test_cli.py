@@ -81,7 +81,12 @@ def test_bad_inputs_one_line_exit_2(tmp_path):
       (("bind", EXAMPLES / "humanoid.obj", EXAMPLES / "humanoid_rig.txt", "-o",
         tmp_path / "o.fbx"), ["unsupported output format"]),
       (("convert", EXAMPLES / "humanoid.obj", "--rig-out", tmp_path / "r.txt"), ["supported"]),
-      (("info",), ["required"]),
+      (("info",), ["give a MESH or --model"]),
+      (("train", "--config", "nope.py", "--workdir", tmp_path / "w"), ["not found"]),
+      (("train", "--config", EXAMPLES.parent / "experiments" / "configs" / "cpu.py", "--workdir",
+        tmp_path / "w", "--cfg.optim.lrr=1"), ["unknown config key", "valid keys"]),
+      (("train", "--config", EXAMPLES.parent / "experiments" / "configs" / "cpu.py", "--workdir",
+        tmp_path / "w", "--cfg.train.steps=many"), ["expected an integer"]),
       (("frobnicate",), ["invalid choice"]),
   ]
   for args, needles in cases:

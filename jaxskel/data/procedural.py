@@ -3,48 +3,58 @@
 The paper trained on 3,193 artist-rigged characters that cannot be downloaded here; this module
 makes stand-ins.  `generate(seed)` builds one character of one of `CATEGORIES` and is a pure
 function of (seed, category, config): the same arguments give the same arrays and, through
-`write_character`, byte-identical files.
+`write_character`, byte-identical files (on one platform; see `ProceduralConfig`).
 
 How a character is made
 -----------------------
 1. **Skeleton and parts.**  A category builder draws proportions, thickness profiles, bone counts
-   and optional parts from ``np.random.default_rng(seed)`` and places joints (y up, facing +z,
-   the character's left on +x).  Every piece of geometry is a *part* owned by one joint: a round
-   cone (tapered capsule) along each bone, owned by the bone's parent joint (the joint whose
-   rotation moves it), ellipsoids for heads, torsos, muscles, fins, ears and wing membranes, and,
-   for robots, toys, eyes and horns, rigid closed meshes (rounded boxes, cylinders, spheres,
-   tubes).  Paired parts are built for the left side and mirrored to x < 0 with small independent
-   jitter of joint positions and radii (`ProceduralConfig.asymmetry`), and are named ``NAME.L`` /
-   ``NAME.R`` as artists do; centre joints lie exactly on x = 0.
-2. **Surface.**  The implicit parts are smoothly unioned (a polynomial smooth minimum whose width
-   is ``blend`` times the thinner part's radius, applied over the parts sorted by distance so the
-   result does not depend on part order) into one signed distance field, sampled on a grid of
-   ``resolution`` cells along the longest side.  Only 8³-node blocks near the surface are
-   evaluated, each with only the parts that can reach it.  Marching cubes (scikit-image) gives a
-   closed surface, quadric decimation (fast-simplification) brings it to the face budget.
-3. **Remeshing.**  ``remesh="adaptive"`` (the default) mimics artists' edge loops: faces within
-   ``joint_zone`` limb radii of an articulated joint are split 1:4 (red-green refinement, new
-   vertices projected back onto the implicit surface), the decimation budget being lowered so
-   the total stays near the target; vertex density is then about four times higher around
-   joints.  ``remesh="uniform"`` skips the refinement and instead relaxes the decimated mesh
-   tangentially (vertices projected back onto the surface), so density carries no joint cue.
+   and optional parts from ``np.random.default_rng([seed, category])`` and places joints (y up,
+   facing +z, the character's left on +x).  Every piece of geometry is a *part* owned by one
+   joint: a round cone (tapered capsule) along each bone, owned by the bone's parent joint (the
+   joint whose rotation moves it); ellipsoids for heads, torsos, muscles, fins, ears and wing
+   membranes; and, for robots, toys, eyes and horns, rigid closed meshes (rounded boxes,
+   spheres, tubes) that stay separate components.  Paired parts are built for the left side and
+   mirrored to x < 0; each side is shifted by a small random offset, its radii scaled by a small
+   random factor and each of its joints jittered a little more (`ProceduralConfig.asymmetry`),
+   and its joints are named ``NAME.L`` / ``NAME.R`` as artists do; centre joints lie exactly on
+   x = 0.  End joints sit inside the tips, about 1.5 radii from the end.
+2. **Surface.**  The implicit parts are smoothly unioned (polynomial smooth minimum, starting
+   from the nearest part, with width ``blend`` × the thinner part's radius, so distant parts
+   change nothing) into one signed distance field sampled on a grid of ``resolution`` cells
+   along the longest side.  Sampling is hierarchical: 16³-node superblocks, then 4³-node blocks
+   near the surface, each evaluated with only the parts that can reach it.  Parts thinner than
+   ``min_radius_cells`` cells are thickened.  Marching cubes (scikit-image) gives a closed
+   surface; quadric decimation (fast-simplification) brings it to the face budget (drawn
+   log-uniformly in ``faces``, at least 70 faces a joint); the rare edges where decimation
+   pinches two sheets together are split again, so every component is closed and
+   edge-manifold.
+3. **Remeshing.**  ``remesh="adaptive"`` (the default) mimics artists' edge loops: after
+   Delaunay edge flips (which remove decimation slivers without moving vertices), faces within
+   ``joint_zone`` limb radii (at most 40 % of the adjacent bones) of each articulated joint are
+   split 1:4 by red-green refinement, the new vertices projected onto the implicit surface; the
+   decimation budget is lowered so that the total stays near the target.  Edges near joints
+   are then about two thirds as long as elsewhere.  ``remesh="uniform"`` skips the refinement
+   and relaxes the mesh tangentially instead (tips kept), so density carries no joint cue.
 4. **Skin weights.**  For each vertex of the implicit surface every part's distance d_i is
    computed; a part weighs ``(1 - (d_i - d_min) / tau)²`` (zero beyond tau), with tau =
    ``weight_blend`` × the smaller of the part's and the nearest part's radius, and only parts
-   whose owner is the nearest part's owner or its parent or child may weigh (so fingers,
-   legs and a hanging arm do not bleed into their neighbours).  Part weights are summed per
-   owner joint, smoothed twice over the mesh edges, cut to ``max_influences`` per vertex and
-   renormalised: the surface near a joint blends its two bones over about one limb radius, as
-   linear blend skinning needs.  Rigid components are weighted 1 to their owner (a rigged horn
-   blends between its segments).
-5. **Placement.**  The lowest vertex is moved to y = 0 and the z extent is centred on 0.
+   whose owner is the nearest part's owner, its parent or a child may weigh (so fingers, legs
+   and a hanging arm do not bleed into their neighbours).  Part weights are summed per owner
+   joint, smoothed twice over the mesh edges, cut to ``max_influences`` per vertex (weights
+   under 0.01 dropped) and renormalised: the surface near a joint blends its two bones over
+   about one limb radius, as linear blend skinning needs.  Rigid components are weighted 1 to
+   their owner (a rigged horn blends between its two segments).
+5. **Placement.**  The character is scaled to a typical size for its category (× 0.7–1.4),
+   its lowest vertex moved to y = 0 and its z extent centred on 0 (x is left alone: the
+   symmetry plane stays x = 0).
 
-Granularity varies: fine parts (fingers, toes, ear tips, tail tips, antennae, fins, eyes...)
-are absent, present as geometry only (weighted to the parent), or present and rigged, at random
-(`fine_prob`, `fine_rigged_prob`), end joints are present per character or not, and spine, neck
-and tail bone counts are drawn; `Character.meta["fine_parts"]` records the choices and
-``meta["bone_radius_p05"]`` the fifth percentile of the rigged bones' radii (as a fraction of the
-longest side), a proxy of the paper's granularity parameter.
+Granularity varies: fine parts (fingers, toes, ears, horns, tail tips, wing tips, antennae,
+fins, beaks, eyes...) are absent, present as geometry only (weighted to the parent), or present
+and rigged, at random (`fine_prob`, `fine_rigged_prob`); a character has end joints or not
+(`end_joint_prob`); spine, neck, tail and finger bone counts are drawn.
+``Character.meta["fine_parts"]`` records the choices and ``meta["bone_radius_p05"]`` the fifth
+percentile of the bones' radii as a fraction of the longest side (a proxy of the paper's
+granularity parameter, which is the fifth percentile of the shape diameter near the bones).
 """
 
 from __future__ import annotations
@@ -79,17 +89,22 @@ REMESH_MODES = ("adaptive", "uniform")
 
 @dataclasses.dataclass(frozen=True)
 class ProceduralConfig:
-  """Settings of the generator (all characters of a data set should share one).
+  """Settings of the generator (all characters of a data set should share one; the whole
+  config is recorded in each character's JSON).  Files are byte-identical for the same seed and
+  config on one platform; another CPU or BLAS build may change the last digits of a few
+  coordinates.
 
   resolution: grid cells along the longest side of the implicit surface (marching cubes).
-  faces: (low, high) target face count, drawn log-uniformly per character.
+  faces: (low, high) target face count, drawn log-uniformly per character (characters with
+    many joints get at least 70 faces a joint; rigid robots land near the range).
   remesh: "adaptive" (denser near articulated joints, as artists model) or "uniform".
-  joint_zone: radius of the adaptive refinement around a joint, in limb radii.
+  joint_zone: radius of the adaptive refinement around a joint, in limb radii (capped at 40 %
+    of the adjacent bones).
   fine_prob: probability that each kind of fine part (fingers, ears, tail tip...) is present.
   fine_rigged_prob: probability that a present fine part has its own joints.
   end_joint_prob: probability that a character has end (leaf) joints at its extremities.
-  asymmetry: standard deviation of the left/right joint jitter, as a fraction of the height;
-    radii are jittered by 6 times this fraction.
+  asymmetry: standard deviation of each side's random offset, as a fraction of the height
+    (joints get a further 0.3× jitter); each side's radii are scaled by 1 ± 6× this fraction.
   blend: smooth-union width, in radii of the thinner of two parts.
   weight_blend: skin-weight blend width, in radii (see the module docstring).
   max_influences: joints per vertex kept in the skin weights.
@@ -101,7 +116,7 @@ class ProceduralConfig:
   resolution: int = 144
   faces: tuple[int, int] = (3000, 12000)
   remesh: str = "adaptive"
-  joint_zone: float = 1.3
+  joint_zone: float = 1.6
   fine_prob: float = 0.55
   fine_rigged_prob: float = 0.6
   end_joint_prob: float = 0.6
@@ -109,12 +124,13 @@ class ProceduralConfig:
   blend: float = 0.6
   weight_blend: float = 1.0
   max_influences: int = 4
-  min_radius_cells: float = 1.6
+  min_radius_cells: float = 2.0
   category_weights: tuple[float, ...] | None = None
 
   def __post_init__(self):
     if self.remesh not in REMESH_MODES:
-      raise InputError(None, f"remesh must be one of {', '.join(REMESH_MODES)}, got {self.remesh!r}")
+      raise InputError(None, f"remesh must be one of {', '.join(REMESH_MODES)}, "
+                       f"got {self.remesh!r}")
     if not 32 <= self.resolution <= 512:
       raise InputError(None, f"resolution {self.resolution} outside 32..512")
     lo, hi = self.faces
@@ -171,6 +187,16 @@ def _frame(axis, lateral=(1.0, 0.0, 0.0)) -> np.ndarray:
   return np.stack([u, np.cross(z, u), z], axis=1)
 
 
+def _end_point(a, tip, r: float) -> np.ndarray:
+  """Where an end joint goes on segment a→tip: inside the tip by 1.5 radii, or by a fifth of
+  the segment if that is more (at most 60 % of it)."""
+  a, tip = np.asarray(a, np.float64), np.asarray(tip, np.float64)
+  seg = tip - a
+  n = float(np.linalg.norm(seg))
+  back = min(max(0.2 * n, 1.5 * r), 0.6 * n)
+  return tip - seg / max(n, 1e-12) * back
+
+
 def _dir(yaw: float, pitch: float) -> np.ndarray:
   """Unit vector: yaw about +y from +x toward +z... measured in degrees; pitch up from the x-z
   plane.  _dir(0, 0) = +x, _dir(90, 0) = +z, _dir(0, -90) = -y."""
@@ -181,21 +207,23 @@ def _dir(yaw: float, pitch: float) -> np.ndarray:
 # ==================================================================== implicit surface field
 
 
-def _smin_sorted(d: np.ndarray, k: np.ndarray) -> np.ndarray:
-  """Smooth minimum over the last axis: parts sorted by distance, polynomial smin with width
-  min(k_nearest, k_part).  Parts farther than the nearest by more than their k do not matter,
-  which makes pruning distant parts exact."""
+def _smin(d: np.ndarray, k: np.ndarray) -> np.ndarray:
+  """Smooth union over the last axis: starting from the nearest part, every other part is
+  blended in (polynomial smooth minimum) with width min(k_nearest, k_part).  A part farther
+  than the nearest by more than its k changes nothing, which makes pruning distant parts
+  exact."""
   if d.shape[-1] == 1:
     return d[..., 0]
-  order = np.argsort(d, axis=-1, kind="stable")
-  d = np.take_along_axis(d, order, -1)
-  k = np.take_along_axis(np.broadcast_to(k, d.shape), order, -1)
-  acc = d[..., 0].copy()
-  k0 = k[..., 0]
-  for t in range(1, d.shape[-1]):
-    kt = np.minimum(k[..., t], k0)
+  kb = np.broadcast_to(k, d.shape)
+  i0 = np.argmin(d, axis=-1)[..., None]
+  acc = np.take_along_axis(d, i0, -1)[..., 0]
+  k0 = np.take_along_axis(kb, i0, -1)[..., 0]
+  i0 = i0[..., 0]
+  for t in range(d.shape[-1]):
+    kt = np.minimum(kb[..., t], k0)
     h = np.maximum(kt - np.abs(acc - d[..., t]), 0.0) / kt
-    acc = np.minimum(acc, d[..., t]) - h * h * kt * 0.25
+    h[i0 == t] = 0.0
+    acc = acc - h * h * kt * 0.25
   return acc
 
 
@@ -261,14 +289,22 @@ class _Parts:
 
   @staticmethod
   def _ell_d(pts, c, R, r):
-    # q = R^T (p - c): (..., n, K, 3)
+    # q = R^T (p - c) per part, kept as three (..., n, K) arrays
     K = c.shape[-2]
     M = np.swapaxes(R, -1, -2).reshape(R.shape[:-3] + (K * 3, 3))  # rows: axis vectors
-    q = (pts @ np.swapaxes(M, -1, -2)).reshape(pts.shape[:-1] + (K, 3))
-    q = q - np.einsum("...kij,...ki->...kj", R, c)[..., None, :, :]
+    q = pts @ np.swapaxes(M, -1, -2)
+    off = np.einsum("...kij,...ki->...kj", R, c)
     r = r[..., None, :, :]
-    k0 = np.sqrt(np.sum((q / r) ** 2, -1))
-    k1 = np.sqrt(np.sum((q / (r * r)) ** 2, -1))
+    k0 = np.zeros(q.shape[:-1] + (K,))
+    k1 = np.zeros_like(k0)
+    for a in range(3):
+      qa = q[..., a::3] - off[..., None, :, a]
+      qa /= r[..., a]
+      k0 += qa * qa
+      qa /= r[..., a]
+      k1 += qa * qa
+    np.sqrt(k0, out=k0)
+    np.sqrt(k1, out=k1)
     return np.where(k1 > 1e-12, k0 * (k0 - 1.0) / np.maximum(k1, 1e-12), -r.min(-1))
 
   def distances(self, pts: np.ndarray) -> np.ndarray:
@@ -286,7 +322,7 @@ class _Parts:
     return out
 
   def value(self, pts: np.ndarray) -> np.ndarray:
-    return _smin_sorted(self.distances(pts), self.k)
+    return _smin(self.distances(pts), self.k)
 
   def gradient(self, pts: np.ndarray, eps: float) -> np.ndarray:
     g = np.empty((len(pts), 3))
@@ -310,60 +346,100 @@ class _Parts:
 
   # ---- the sampled grid
 
-  def sample_grid(self, origin: np.ndarray, h: float, shape: tuple[int, int, int],
-                  block: int = 8) -> np.ndarray:
-    """Field values on the grid origin + h·(i, j, k); exact near the surface, and elsewhere the
-    block-centre value (whose sign is right for the whole block)."""
-    nb = [s // block for s in shape]
-    ii = [np.arange(n) * block + (block - 1) / 2 for n in nb]
-    centres = origin + h * np.stack(np.meshgrid(*ii, indexing="ij"), -1).reshape(-1, 3)
-    rho = 1.5 * math.sqrt(3) * (block - 1) / 2 * h  # block half-diagonal, with slack
-    dc = self.distances(centres)
-    fc = _smin_sorted(dc, self.k)
-    vol = np.repeat(np.repeat(np.repeat(fc.reshape(nb), block, 0), block, 1), block, 2)
-    surface = np.flatnonzero(np.abs(fc) <= rho + 2 * h)
-    if len(surface) == 0:
-      return vol
-    C = self.num_cones
-    E = len(self.ec)
-    dmin = dc[surface].min(1, keepdims=True)
-    relevant = dc[surface] <= dmin + 2 * rho + self.k[None, :]
-    # padding parts far away so every block has the same number of parts within a chunk
-    far = np.full(3, 1e4)
-    ca = np.concatenate([self.ca, far[None]])
-    cb = np.concatenate([self.cb, far[None] + 1e-3])
-    cra = np.concatenate([self.cra, [1e-4]])
-    crb = np.concatenate([self.crb, [1e-4]])
-    ec = np.concatenate([self.ec, far[None]])
-    eR = np.concatenate([self.eR, np.eye(3)[None]])
-    er = np.concatenate([self.er, np.full((1, 3), 1e-4)])
-    kc = np.concatenate([self.k[:C], [1e-4]])
-    ke = np.concatenate([self.k[C:], [1e-4]])
-    rc, re_ = relevant[:, :C], relevant[:, C:]
+  def _padded(self):
+    """Parameter arrays with one far-away dummy part appended to each kind."""
+    if not hasattr(self, "_pad"):
+      far = np.full((1, 3), 1e4)
+      C = self.num_cones
+      self._pad = (np.concatenate([self.ca, far]), np.concatenate([self.cb, far + 1e-3]),
+                   np.concatenate([self.cra, [1e-4]]), np.concatenate([self.crb, [1e-4]]),
+                   np.concatenate([self.ec, far]), np.concatenate([self.eR, np.eye(3)[None]]),
+                   np.concatenate([self.er, np.full((1, 3), 1e-4)]),
+                   np.concatenate([self.k[:C], [1e-4]]), np.concatenate([self.k[C:], [1e-4]]))
+    return self._pad
+
+  def _grouped(self, pts: np.ndarray, rel: np.ndarray, budget: int = 1_500_000):
+    """For points pts (B, m, 3) in B blocks and the parts `rel` (B, P) that may matter to each
+    block, yields (sel, index, d, k): blocks `sel`, their parts' indices (len(sel), K; P for
+    padding), distances (len(sel), m, K) and blend widths (len(sel), 1, K)."""
+    C, E = self.num_cones, len(self.ec)
+    P = C + E
+    ca, cb, cra, crb, ec, eR, er, kc, ke = self._padded()
+    rc, re_ = rel[:, :C], rel[:, C:]
     nc, ne = rc.sum(1), re_.sum(1)
-    order = np.argsort(nc + ne, kind="stable")
+    keys = nc * (E + 1) + ne
+    order = np.argsort(keys, kind="stable")
+    bounds = np.flatnonzero(np.diff(keys[order])) + 1
+    for members in np.split(order, bounds):
+      Kc, Ke = max(int(nc[members[0]]), 1), max(int(ne[members[0]]), 1)
+      step = max(1, budget // (pts.shape[1] * (Kc + Ke)))
+      for s0 in range(0, len(members), step):
+        sel = members[s0:s0 + step]
+        ic = np.argsort(~rc[sel], axis=1, kind="stable")[:, :Kc]
+        ic = np.where(np.take_along_axis(rc[sel], ic, 1), ic, C)
+        ie = np.argsort(~re_[sel], axis=1, kind="stable")[:, :Ke]
+        ie = np.where(np.take_along_axis(re_[sel], ie, 1), ie, E)
+        p = pts[sel]
+        d = np.concatenate([self._cone_d(p, ca[ic], cb[ic], cra[ic], crb[ic]),
+                            self._ell_d(p, ec[ie], eR[ie], er[ie])], -1)
+        index = np.concatenate([np.where(ic < C, ic, P), np.where(ie < E, C + ie, P)], 1)
+        k = np.concatenate([kc[ic], ke[ie]], -1)[:, None, :]
+        yield sel, index, d, k
+
+  def sample_grid(self, origin: np.ndarray, h: float, shape: tuple[int, int, int],
+                  block: int = 4, group: int = 4) -> np.ndarray:
+    """Field values on the grid origin + h·(i, j, k) (`shape` a multiple of block·group).
+
+    Exact in blocks of block³ nodes near the surface, each evaluated with only the parts that
+    can reach it; elsewhere a value of the right sign (the nearest part's distance at the
+    centre of the block, or of its superblock of group³ blocks when far from the surface).
+    Distances are treated as 1.5-Lipschitz (ellipsoid distances are estimates)."""
+    P = len(self.owner)
+    kq = 0.25 * float(self.k.max(initial=0.0))
+    S = block * group
+    ng = [s // S for s in shape]
+    nb = [n * group for n in ng]
+    ii = [np.arange(n) * S + (S - 1) / 2 for n in ng]
+    cA = origin + h * np.stack(np.meshgrid(*ii, indexing="ij"), -1).reshape(-1, 3)
+    rhoA = 1.5 * math.sqrt(3) * (S - 1) / 2 * h
+    dA = self.distances(cA)
+    mA = dA.min(1)
+    # the volume is kept as (blocks, block³ nodes) and reordered at the end
+    bval = np.repeat(np.repeat(np.repeat(mA.reshape(ng), group, 0), group, 1), group, 2)
+    vb = np.repeat(bval.reshape(-1, 1), block ** 3, axis=1)
+    candA = np.flatnonzero((mA >= -(rhoA + 2 * h)) & (mA <= rhoA + 2 * h + kq))
+
+    def finish() -> np.ndarray:
+      return vb.reshape(nb + [block] * 3).transpose(0, 3, 1, 4, 2, 5).reshape(shape)
+
+    if len(candA) == 0:
+      return finish()
+    relA = dA[candA] <= mA[candA, None] + 2 * rhoA + self.k[None, :]
+    # level B: the centres of the blocks inside candidate superblocks
+    sub = np.stack(np.meshgrid(*[np.arange(group)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    ga = np.stack(np.unravel_index(candA, ng), -1)
+    bidx = (ga[:, None, :] * group + sub[None]).reshape(-1, 3)
+    bflat = np.ravel_multi_index(tuple(bidx.T), nb)
+    relB = np.repeat(relA, len(sub), axis=0)
+    cB = (origin + h * (bidx * block + (block - 1) / 2))[:, None, :]
+    dB = np.full((len(bidx), P + 1), np.inf)
+    for sel, index, d, _ in self._grouped(cB, relB):
+      dB[sel[:, None], index] = d[:, 0, :]
+    dB = dB[:, :P]
+    mB = dB.min(1)
+    rho = 1.5 * math.sqrt(3) * (block - 1) / 2 * h
+    is_surf = (mB >= -(rho + 2 * h)) & (mB <= rho + 2 * h + kq)
+    vb[bflat[~is_surf]] = mB[~is_surf, None]
+    surface = np.flatnonzero(is_surf)
+    if len(surface) == 0:
+      return finish()
+    relC = dB[surface] <= mB[surface, None] + 2 * rho + self.k[None, :]
     local = np.stack(np.meshgrid(*[np.arange(block)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    bidx = np.stack(np.unravel_index(surface, nb), -1)  # (S, 3) block coordinates
-    pos = 0
-    while pos < len(order):
-      kmax = int(nc[order[pos]] + ne[order[pos]])
-      chunk_len = max(1, 3_000_000 // (block ** 3 * max(kmax, 1) * 2))
-      sel = order[pos:pos + chunk_len]
-      pos += len(sel)
-      Kc = max(1, int(nc[sel].max()))
-      Ke = max(1, int(ne[sel].max()))
-      ic = np.argsort(~rc[sel], axis=1, kind="stable")[:, :Kc]
-      ic = np.where(np.take_along_axis(rc[sel], ic, 1), ic, C)
-      ie = np.argsort(~re_[sel], axis=1, kind="stable")[:, :Ke]
-      ie = np.where(np.take_along_axis(re_[sel], ie, 1), ie, E)
-      nodes = bidx[sel][:, None, :] * block + local[None]  # (b, n, 3)
-      pts = origin + h * nodes
-      d = np.concatenate([self._cone_d(pts, ca[ic], cb[ic], cra[ic], crb[ic]),
-                          self._ell_d(pts, ec[ie], eR[ie], er[ie])], -1)
-      k = np.concatenate([kc[ic], ke[ie]], -1)[:, None, :]
-      f = _smin_sorted(d, k)
-      vol[nodes[..., 0], nodes[..., 1], nodes[..., 2]] = f
-    return vol
+    pts = origin + h * (bidx[surface][:, None, :] * block + local[None])
+    sflat = bflat[surface]
+    for sel, _, d, k in self._grouped(pts, relC):
+      vb[sflat[sel]] = _smin(d, k)
+    return finish()
 
 
 # ======================================================================== mesh utilities
@@ -403,6 +479,19 @@ def _clean(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   ok = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
   area = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
   f = f[ok & (area > 1e-14)]
+  # quadric decimation occasionally leaves a pair of coincident faces (a zero-volume fin);
+  # dropping both keeps the surface closed
+  _, inv, cnt = np.unique(np.sort(f, 1), axis=0, return_inverse=True, return_counts=True)
+  inv = inv.reshape(-1)
+  if (cnt > 1).any():
+    first = np.zeros(len(cnt), bool)
+    keep = np.ones(len(f), bool)
+    for i in np.flatnonzero(cnt[inv] > 1):
+      g = inv[i]
+      if cnt[g] % 2 == 0 or first[g]:
+        keep[i] = False
+      first[g] = True
+    f = f[keep]
   used = np.zeros(len(v), bool)
   used[f.reshape(-1)] = True
   remap = np.cumsum(used) - 1
@@ -456,15 +545,104 @@ def _refine(v: np.ndarray, f: np.ndarray, zone: np.ndarray,
   return v, np.concatenate(out)
 
 
+def _flip_edges(v: np.ndarray, f: np.ndarray, passes: int = 6,
+                max_dihedral_deg: float = 12.0) -> np.ndarray:
+  """Delaunay edge flips between nearly coplanar faces: replaces the slivers quadric
+  decimation leaves by better-shaped triangles without moving any vertex (so thin tips keep
+  their length).  Flips are applied in independent sets, a few passes."""
+  cos_max = math.cos(math.radians(max_dihedral_deg))
+  f = f.copy()
+  for _ in range(passes):
+    edges, fe = _edges_unique(f)
+    E = len(edges)
+    # the two faces of each edge and the position of the edge in them
+    owner = np.full((E, 2), -1, np.int64)
+    slot = np.zeros((E, 2), np.int64)
+    flat = fe.reshape(-1)
+    order = np.argsort(flat, kind="stable")
+    cnt = np.bincount(flat, minlength=E)
+    if np.any(cnt != 2):
+      ok_e = cnt == 2
+    else:
+      ok_e = np.ones(E, bool)
+    start = np.concatenate([[0], np.cumsum(cnt)])
+    first = order[start[:-1]]
+    second = order[np.minimum(start[:-1] + 1, len(order) - 1)]
+    owner[:, 0], slot[:, 0] = first // 3, first % 3
+    owner[:, 1], slot[:, 1] = second // 3, second % 3
+    f0, k0 = owner[:, 0], slot[:, 0]
+    f1, k1 = owner[:, 1], slot[:, 1]
+    a = f[f0, k0]
+    b = f[f0, (k0 + 1) % 3]
+    c = f[f0, (k0 + 2) % 3]
+    d = f[f1, (k1 + 2) % 3]
+    pa, pb, pc, pd = v[a], v[b], v[c], v[d]
+
+    def angle(p, q, r):  # angle at p of triangle p q r
+      u, w = q - p, r - p
+      cosv = np.einsum("ij,ij->i", u, w) / np.maximum(
+          np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1), 1e-30)
+      return np.arccos(np.clip(cosv, -1.0, 1.0))
+
+    n0 = np.cross(pb - pa, pc - pa)
+    n1 = np.cross(pa - pb, pd - pb)
+    coplanar = np.einsum("ij,ij->i", n0, n1) > cos_max * np.maximum(
+        np.linalg.norm(n0, axis=1) * np.linalg.norm(n1, axis=1), 1e-30)
+    excess = angle(pc, pa, pb) + angle(pd, pb, pa) - math.pi
+    # the flipped faces (a, d, c) and (d, b, c) must keep the orientation
+    m0 = np.cross(pd - pa, pc - pa)
+    m1 = np.cross(pb - pd, pc - pd)
+    keeps = (np.einsum("ij,ij->i", m0, n0 + n1) > 0) & (np.einsum("ij,ij->i", m1, n0 + n1) > 0)
+    cand = ok_e & coplanar & keeps & (excess > 1e-3) & (c != d) & (f0 != f1)
+    if not cand.any():
+      break
+    # the new edge c-d must not exist already
+    ce = np.flatnonzero(cand)
+    key_new = np.sort(np.stack([c[ce], d[ce]], 1), 1)
+    exist = {(int(p), int(q)) for p, q in edges}
+    fresh = np.array([(int(p), int(q)) not in exist for p, q in key_new], bool)
+    ce = ce[fresh]
+    if not len(ce):
+      break
+    # independent set: an edge flips when it is the worst edge of both its faces
+    score = np.full(len(f), -np.inf)
+    np.maximum.at(score, f0[ce], excess[ce])
+    np.maximum.at(score, f1[ce], excess[ce])
+    win = ce[(excess[ce] >= score[f0[ce]]) & (excess[ce] >= score[f1[ce]])]
+    claimed = np.zeros(len(f), bool)
+    chosen = []
+    for e in win:  # ties: first come
+      if not claimed[f0[e]] and not claimed[f1[e]]:
+        claimed[f0[e]] = claimed[f1[e]] = True
+        chosen.append(e)
+    chosen = np.asarray(chosen, np.int64)
+    if not len(chosen):
+      break
+    f[f0[chosen]] = np.stack([a[chosen], d[chosen], c[chosen]], 1)
+    f[f1[chosen]] = np.stack([d[chosen], b[chosen], c[chosen]], 1)
+  return f
+
+
 def _relax(v: np.ndarray, f: np.ndarray, project: Callable[[np.ndarray], np.ndarray],
-           iterations: int = 3) -> np.ndarray:
-  """Tangential Laplacian relaxation (evens out edge lengths), projected back each time."""
+           iterations: int = 3, keep: np.ndarray | None = None) -> np.ndarray:
+  """Tangential Laplacian relaxation (evens out the slivers quadric decimation leaves),
+  projected back onto the surface each time.  Vertices flagged in `keep` (tips) stay put, and
+  a step is at most a quarter of the vertex's mean edge length, so thin tips do not shrink."""
   A = _adjacency(f, len(v))
+  e, _ = _edges_unique(f)
+  elen = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
+  deg = np.bincount(e.reshape(-1), minlength=len(v))
+  mean_len = np.bincount(e.reshape(-1), np.repeat(elen, 2), minlength=len(v)) / np.maximum(deg, 1)
   for _ in range(iterations):
     n = _vertex_normals(v, f)
     lap = A @ v - v
     lap -= np.sum(lap * n, 1, keepdims=True) * n
-    v = project(v + 0.6 * lap)
+    step = 0.5 * lap
+    norm = np.linalg.norm(step, axis=1, keepdims=True)
+    step *= np.minimum(1.0, 0.25 * mean_len[:, None] / np.maximum(norm, 1e-30))
+    if keep is not None:
+      step[keep] = 0.0
+    v = project(v + step)
   return v
 
 
@@ -615,6 +793,7 @@ class _Builder:
     self.box_n = 4                   # subdivisions of a rigid box's side (set from the budget)
     self._side = 0
     self._rfac = 1.0
+    self._off = np.zeros(3)
 
   # ---- random draws
   def u(self, lo: float, hi: float) -> float:
@@ -643,13 +822,18 @@ class _Builder:
   # ---- sides
   @contextlib.contextmanager
   def side(self, s: int) -> Iterator[None]:
-    prev = self._side, self._rfac
+    """Builds one side: left-frame coordinates are mirrored for s = -1, and the whole side is
+    shifted by a small random offset and its radii scaled by a small random factor (the
+    character's asymmetries); each joint gets a further, smaller jitter."""
+    prev = self._side, self._rfac, self._off
+    a = self.cfg.asymmetry
     self._side = s
-    self._rfac = 1.0 + float(np.clip(self.rng.normal(0.0, 6 * self.cfg.asymmetry), -0.08, 0.08))
+    self._rfac = 1.0 + float(np.clip(self.rng.normal(0.0, 6 * a), -15 * a, 15 * a))
+    self._off = np.clip(self.rng.normal(0.0, a, 3), -2.5 * a, 2.5 * a)
     try:
       yield
     finally:
-      self._side, self._rfac = prev
+      self._side, self._rfac, self._off = prev
 
   def pair(self, fn: Callable[[float, str], None]) -> None:
     """Builds a left/right pair: fn(sx, tag) draws the left one with x offsets multiplied by sx.
@@ -664,9 +848,21 @@ class _Builder:
       fn(-1.0, "_in")
 
   def M(self, p) -> np.ndarray:
+    """Current (left) frame to world."""
     p = np.array(p, np.float64)
-    if self._side < 0:
-      p[..., 0] = -p[..., 0]
+    if self._side:
+      if self._side < 0:
+        p[..., 0] = -p[..., 0]
+      p = p + self._off
+    return p
+
+  def L(self, j: int) -> np.ndarray:
+    """Joint position in the current (left) frame (the inverse of `M`)."""
+    p = np.array(self.pos[j], np.float64)
+    if self._side:
+      p = p - self._off
+      if self._side < 0:
+        p[0] = -p[0]
     return p
 
   def r(self, radius: float) -> float:
@@ -677,7 +873,8 @@ class _Builder:
     p = self.M(p)
     if self._side:
       name = name + _SIDE_SUFFIX[self._side]
-      p = p + self.rng.normal(0.0, self.cfg.asymmetry, 3)
+      a = self.cfg.asymmetry * 0.3
+      p = p + np.clip(self.rng.normal(0.0, a, 3), -2.5 * a, 2.5 * a)
     else:
       p[0] = 0.0 if abs(p[0]) < 1e-12 else p[0]
     if name in self.names:
@@ -690,10 +887,6 @@ class _Builder:
 
   def end(self, name: str, parent: int, p) -> int | None:
     return self.joint(name, parent, p) if self.ends else None
-
-  def L(self, j: int) -> np.ndarray:
-    """Joint position in the current (left) frame."""
-    return self.M(self.pos[j])
 
   def _touch(self, j: int, r: float) -> None:
     self.jrad[j] = max(self.jrad[j], float(r))
@@ -773,15 +966,18 @@ class _Builder:
     for i, p in enumerate(pts[:-1]):
       prev = self.joint(f"{name}{sep}{first + i}", prev, p)
       js.append(prev)
-    tip = self.end(f"{name}_end", js[-1], pts[-1]) if end else None
+    # the end joint sits a little inside the tip, as artists place it
+    tip = (self.end(f"{name}_end", js[-1], _end_point(pts[-2], pts[-1], radii[-1])) if end
+           else None)
     for i in range(len(js)):
-      nxt = js[i + 1] if i + 1 < len(js) else tip
-      if nxt is None:
+      if i + 1 < len(js):
+        self.bone(js[i], js[i + 1], radii[i], radii[i + 1])
+      else:
         self.cone(js[i], self.L(js[i]), pts[i + 1], radii[i], radii[i + 1])
         self._touch(js[i], self.r(radii[i]))
         self.bone_radii.append(self.r(min(radii[i], radii[i + 1])))
-      else:
-        self.bone(js[i], nxt, radii[i], radii[i + 1])
+        if tip is not None:
+          self._touch(tip, self.r(radii[i + 1]))
     return js
 
 
@@ -894,7 +1090,10 @@ def _eye_pair(b: _Builder, head: int, origin, centre, radius: float, state: str)
 
   def eye(sx: float, tag: str) -> None:
     c = origin + centre * np.array([sx, 1.0, 1.0])
-    owner = b.joint("eye" + tag, head, c) if state == "rigged" else head
+    owner = head
+    if state == "rigged":
+      owner = b.joint("eye" + tag, head, c)
+      c = b.L(owner)
     b.sphere(owner, c, radius, n=8)
 
   b.pair(eye)
@@ -1160,7 +1359,7 @@ def _upper(b: _Builder, base: int, P: dict, spine_name: str = "spine") -> int:
     f = (k + 0.5) / (len(seq) - 1)
     w = np.interp(f, [0.0, 0.45, 1.0], [hw, ww, cw * 0.95])
     d = np.interp(f, [0.0, 0.45, 1.0], [cd, cd * 0.9, cd])
-    b.ell_seg(seq[k], b.L(seq[k]), b.L(seq[k + 1]), w, d, extend=1.3)
+    b.ell_seg(seq[k], b.L(seq[k]), b.L(seq[k + 1]), w, d, extend=1.7)
     b._touch(seq[k], max(w, d))
   if P["belly"] > 0.15:
     owner = seq[1] if len(seq) > 2 else base
@@ -1197,7 +1396,7 @@ def _upper(b: _Builder, base: int, P: dict, spine_name: str = "spine") -> int:
     js = []
     prev = chest
     for i in range(n):
-      prev = b.joint("neck" + (str(i + 1) if n > 1 or True else "") + tag, prev,
+      prev = b.joint(f"neck{i + 1}{tag}", prev,
                      start + d * length * i / n)
       js.append(prev)
     b.bone(chest, js[0], nr * 1.15, nr * 1.05)
@@ -1227,6 +1426,8 @@ def _upright(b: _Builder, style: str, *, arm_pairs: int = 1, heads: int = 1, win
            head_lean=b.u(15, 35), neck_n=b.randint(1, 2), arm_drop=b.u(0.06, 0.09))
   arm_scale = 1.0 if human else b.u(0.8, 1.2)
   P["arms"] = [_arm_params(b, t, human, arm_scale * (1 - 0.1 * k)) for k in range(arm_pairs)]
+  for AP in P["arms"][1:]:  # extra arms: fingers modelled at most, not rigged
+    AP["fingers"] = "geometry" if AP["fingers"] == "rigged" else AP["fingers"]
   P["wings"] = _wing_params(b, b.u(0.45, 0.8), "bat") if wings else None
   P["headp"] = _head_params(b, head_h, human)
   if lower == "legs":
@@ -1295,7 +1496,7 @@ def _quad_body(b: _Builder, Q: dict, names=("hips", "spine", "chest")) -> tuple[
     f = (k + 0.5) / (len(seq) - 1)
     r = rh + (rc - rh) * f
     b.ell_seg(seq[k], b.L(seq[k]), b.L(seq[k + 1]), r * 0.95, r * (1.02 + 0.15 * Q["belly"]),
-              extend=1.35, offset=(0.0, -r * 0.1 * Q["belly"], 0.0))
+              extend=1.7, offset=(0.0, -r * 0.1 * Q["belly"], 0.0))
     b._touch(seq[k], r)
   b.ell(hips, b.L(hips) + (0.0, 0.0, -rh * 0.2), (rh * 0.95, rh, rh * 1.25))
   b.ell(chest, b.L(chest) + (0.0, -rc * 0.1, 0.0), (rc * 0.92, rc * 1.1, rc * 1.2))
@@ -1355,9 +1556,8 @@ def _quad_leg(b: _Builder, parent: int, kind: str, Q: dict) -> None:
   if Q["toe"]:
     toe = b.joint(name("toe"), ft, paw)
     b.bone(ft, toe, r_ft, r_ft * 0.9)
-    te = b.end(name("toe_end"), toe, paw + (0.0, 0.0, r_ft * 0.9))
+    b.end(name("toe_end"), toe, paw + (0.0, 0.0, r_ft * 0.9))
     b.ell(toe, paw + (0.0, 0.0, r_ft * 0.2), (r_ft * 1.15, foot_y, r_ft * 1.6))
-    del te
   else:
     b.cone(ft, b.L(ft), paw, r_ft, r_ft * 0.9)
     b.ell(ft, paw + (0.0, 0.0, r_ft * 0.2), (r_ft * 1.15, foot_y, r_ft * 1.6))
@@ -1504,7 +1704,7 @@ def _build_bird(b: _Builder) -> None:
             b.fine_state("eyes", 0.5, 0.25))
   # legs and toes
   toes = b.fine_state("toes", 0.7)
-  tl = b.u(0.05, 0.09)
+  tl = b.u(0.08, 0.13)
   hallux = b.chance(0.8)
   rl = b.u(0.012, 0.02)
 
@@ -1526,9 +1726,10 @@ def _build_bird(b: _Builder) -> None:
     if hallux:
       specs.append(("toe_back", -90.0, 0.6))
     for nm, yaw, k in specs:
-      d = _dir(yaw, -3)
-      pts = [fp, fp + d * tl * k * 0.5, fp + d * tl * k]
-      rr = [rl * 0.9, rl * 0.75, rl * 0.6]
+      d = _dir(yaw, -2)
+      p0 = fp + d * rl * 0.8
+      pts = [p0, p0 + d * tl * k * 0.5, p0 + d * tl * k]
+      rr = [rl * 0.9, rl * 0.8, rl * 0.7]
       if toes == "rigged":
         b.chain(nm, foot, pts, rr)
       else:
@@ -1552,34 +1753,31 @@ def _build_bird(b: _Builder) -> None:
       end_p = b.L(wr) + np.array([0.37, -0.03, -0.08]) * span
       lat = (0.0, 0.0, 1.0)
       offs = [np.array([0.0, 0.0, -c * 0.42]) for c in chords]
-    else:
-      el = b.joint("elbow", sh, b.L(sh) + np.array([0.015, -by * 0.25, -bz * 0.5]))
-      wr = b.joint("wrist", el, b.L(el) + np.array([0.01, by * 0.15, bz * 0.2]))
-      end_p = b.L(wr) + np.array([0.0, -by * 0.1, -bz * 1.3])
-      lat = (0.0, 1.0, 0.0)
+    else:  # folded along the body's side, the tip toward the tail
+      el = b.joint("elbow", sh, b.L(sh) - a * bz * 0.45 - upv * by * 0.3 + (0.01, 0.0, 0.0))
+      wr = b.joint("wrist", el, b.L(el) + a * bz * 0.2 + upv * by * 0.12)
+      end_p = b.L(wr) - a * bz * 1.35 - upv * by * 0.05 + (0.01, 0.0, 0.0)
+      lat = upv
       offs = [np.zeros(3)] * 3
     b.bone(sh, el, rw, rw * 0.85)
     b.bone(el, wr, rw * 0.85, rw * 0.7)
     js = [sh, el, wr]
     if tip == "rigged":
       mid = b.joint("wingtip", wr, b.L(wr) + (end_p - b.L(wr)) * 0.5)
-      te = b.end("wingtip_end", mid, end_p)
+      b.end("wingtip_end", mid, b.L(mid) + (end_p - b.L(mid)) * 0.8)
       b.bone(wr, mid, rw * 0.7, rw * 0.55)
-      if te is not None:
-        b.bone(mid, te, rw * 0.55, rw * 0.4)
-      else:
-        b.cone(mid, b.L(mid), end_p, rw * 0.55, rw * 0.4)
+      b.cone(mid, b.L(mid), end_p, rw * 0.55, rw * 0.4)
     else:
       b.cone(wr, b.L(wr), end_p, rw * 0.7, rw * 0.4)
-      b.end("wing_end", wr, end_p)
+      b.end("wing_end", wr, b.L(wr) + (end_p - b.L(wr)) * 0.85)
     pts = [b.L(sh), b.L(el), b.L(wr), end_p]
     if spread:
       for k in range(3):
         b.ell_seg(js[k], pts[k], pts[k + 1], chords[k] * 0.5, thick, lateral=lat, extend=1.15,
                   offset=offs[k])
     else:
-      b.ell_seg(wr, pts[0] + (0.0, 0.0, -bz * 0.2), end_p, by * 0.42, thick, lateral=lat,
-                extend=1.0)
+      b.ell_seg(wr, pts[0] - a * bz * 0.1, end_p, by * 0.45, thick * 1.3, lateral=lat,
+                extend=1.05, offset=upv * by * 0.05)
 
   b.pair(wing)
   # tail with a fan of feathers
@@ -1613,7 +1811,7 @@ def _build_fish(b: _Builder) -> None:
   body = b.joint("body", None, (0.0, yc, 0.08))
   head = b.joint("head", body, (0.0, yc, 0.26))
   tip_p = np.array([0.0, yc, 0.41])
-  he = b.end("head_end", head, tip_p)
+  b.end("head_end", head, tip_p)
   n = b.randint(3, 7)
   zs = np.linspace(0.08, z_ped, n + 1)[1:]
   spine, prev = [], body
@@ -1628,9 +1826,8 @@ def _build_fish(b: _Builder) -> None:
     prev = j
   for owner, pa, pc in segs:
     zm = 0.5 * (pa[2] + pc[2])
-    b.ell_seg(owner, pa, pc, wmax * prof(zm), hmax * prof(zm), extend=1.45)
+    b.ell_seg(owner, pa, pc, wmax * prof(zm), hmax * prof(zm), extend=2.0)
     b._touch(owner, hmax * prof(zm) * 0.6)
-  del he
   # tail fin
   ped = b.L(spine[-1])
   fin_state = b.fine_state("tail_fin", 1.0, 0.5)
@@ -1639,9 +1836,10 @@ def _build_fish(b: _Builder) -> None:
   owner = spine[-1]
   if fin_state == "rigged":
     owner = b.joint("tailfin", spine[-1], ped + (0.0, 0.0, -0.05))
-    b.end("tailfin_end", owner, ped + (0.0, 0.0, -0.05 - fl * 0.6))
+    b.end("tailfin_end", owner, ped + (0.0, 0.0, -0.03 - fl * 0.3))
     b._touch(owner, hmax * 0.2)
   fin0 = ped + (0.0, 0.0, -0.03)
+  b.ell(owner, fin0 + (0.0, 0.0, -fl * 0.25), (thin * 1.5, fh * 0.3, fl * 0.32))
   if b.variant == "forked":
     for sgn in (1.0, -1.0):
       b.ell_seg(owner, fin0, fin0 + (0.0, sgn * fh, -fl), fl * 0.2, thin,
@@ -1842,11 +2040,8 @@ def _build_insect(b: _Builder) -> None:
       tip[1] = rf * 0.8
       b.bone(hip, kn, rf * 1.2, rf)
       b.bone(kn, an, rf, rf * 0.8)
-      te = b.end(f"leg{i + 1}_end", an, tip)
-      if te is None:
-        b.cone(an, b.L(an), tip, rf * 0.8, rf * 0.6)
-      else:
-        b.bone(an, te, rf * 0.8, rf * 0.6)
+      b.end(f"leg{i + 1}_end", an, _end_point(b.L(an), tip, rf * 0.7))
+      b.cone(an, b.L(an), tip, rf * 0.85, rf * 0.7)
 
     b.pair(leg)
   b.forward = (b.names[0], "head")
@@ -1959,12 +2154,14 @@ def _build_robot(b: _Builder) -> None:
         if claws == "rigged":
           j1 = b.joint(f"claw{k + 1}_1", wr, c0)
           j2 = b.joint(f"claw{k + 1}_2", j1, c1)
-          b.end(f"claw{k + 1}_end", j2, c2)
+          b.end(f"claw{k + 1}_end", j2, c1 + (c2 - c1) * 0.7)
           o1, o2 = j1, j2
+          c0, c1 = b.L(j1), b.L(j2)
         else:
           o1 = o2 = wr
-        b.box_seg(o1, c0 - dh * 0.008, c1, aw * 0.28, aw * 0.28, rounding=0.4, n=2)
-        b.box_seg(o2, c1, c2, aw * 0.24, aw * 0.24, rounding=0.4, n=2)
+        b.box_seg(o1, c0 - dh * 0.008, c1, aw * 0.28, aw * 0.28, rounding=0.4, n=2,
+                  overlap=aw * 0.15)
+        b.box_seg(o2, c1, c2, aw * 0.24, aw * 0.24, rounding=0.4, n=2, overlap=aw * 0.1)
 
     b.pair(arm)
     lw = 0.04 * t
@@ -2014,7 +2211,7 @@ def _build_robot(b: _Builder) -> None:
     if b.chance(0.5):
       t1 = b.joint("tail1", root, (0.0, y + bh * 0.5, -L / 2 - 0.04))
       t2 = b.joint("tail2", t1, (0.0, y + bh * 0.5 + 0.06, -L / 2 - 0.12))
-      b.end("tail_end", t2, (0.0, y + bh * 0.5 + 0.1, -L / 2 - 0.2))
+      b.end("tail_end", t2, (0.0, y + bh * 0.5 + 0.09, -L / 2 - 0.18))
       b.box_seg(t1, b.L(t1), b.L(t2), 0.015, 0.015, rounding=0.5, n=2, overlap=0.01)
       b.box_seg(t2, b.L(t2), b.L(t2) + (0.0, 0.04, -0.08), 0.012, 0.012, rounding=0.5, n=2)
   else:
@@ -2154,9 +2351,9 @@ def _implicit_surface(parts: _Parts, h: float) -> tuple[np.ndarray, np.ndarray]:
   lo, hi = parts.bounds()
   pad = 3 * h + float(parts.k.max(initial=0.0))
   lo, hi = lo - pad, hi + pad
-  block = 8
-  shape = tuple(int(math.ceil((hi[a] - lo[a]) / h / block)) * block + block for a in range(3))
-  vol = parts.sample_grid(lo, h, shape, block)
+  S = 16  # block (4) x group (4)
+  shape = tuple(int(math.ceil((hi[a] - lo[a]) / h / S)) * S for a in range(3))
+  vol = parts.sample_grid(lo, h, shape, 4, 4)
   v, f, _, _ = marching_cubes(vol, 0.0, spacing=(h, h, h), allow_degenerate=False)
   v = v.astype(np.float64) + lo
   f = f.astype(np.int64)
@@ -2165,12 +2362,137 @@ def _implicit_surface(parts: _Parts, h: float) -> tuple[np.ndarray, np.ndarray]:
   return v, f
 
 
+def _open_edges(f: np.ndarray) -> int:
+  """Number of edges not shared by exactly two faces."""
+  e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1)
+  _, cnt = np.unique(e, axis=0, return_counts=True)
+  return int((cnt != 2).sum())
+
+
+def _split_pinches(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """Repairs places where two sheets of the surface touch along an edge (quadric decimation
+  rarely collapses a thin bridge into such a pinch).  The faces at each edge shared by 2k
+  faces are paired into sheets: by connectivity through ordinary edges around an end of the
+  edge where that decides it, else by the solid wedge they bound (angle around the edge).
+  Every vertex of such an edge then gets a copy per extra fan of faces, so the surface is
+  closed and edge-manifold again (the sheets touching, no longer sharing edges)."""
+  d = np.stack([f, np.roll(f, -1, axis=1)], -1).reshape(-1, 2)
+  key = np.sort(d, 1)
+  uniq, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+  inv = inv.reshape(-1)
+  bad = np.flatnonzero((cnt > 2) & (cnt % 2 == 0))
+  if len(bad) == 0:
+    return v, f
+  fid = np.arange(len(d)) // 3
+  order = np.argsort(inv, kind="stable")
+  start = np.concatenate([[0], np.cumsum(cnt)])
+  faces_of = lambda e: [int(g) for g in fid[order[start[e]:start[e + 1]]]]  # noqa: E731
+  edge_id = {(int(p), int(q)): i for i, (p, q) in enumerate(uniq)}
+  eid = lambda p, q: edge_id[(min(p, q), max(p, q))]  # noqa: E731
+
+  def half_fans(c: int) -> dict[int, int]:
+    """Faces around vertex c, labelled by component through ordinary (two-face) edges."""
+    around = [int(g) for g in np.flatnonzero((f == c).any(1))]
+    root = {g: g for g in around}
+
+    def find(x: int) -> int:
+      while root[x] != x:
+        root[x] = root[root[x]]
+        x = root[x]
+      return x
+
+    for g in around:
+      for x in f[g]:
+        if int(x) != c:
+          e = eid(c, int(x))
+          if cnt[e] == 2:
+            for h in faces_of(e):
+              if h != g and h in root:
+                root[find(g)] = find(h)
+    return {g: find(g) for g in around}
+
+  fans_at = {int(c): half_fans(int(c)) for c in np.unique(uniq[bad])}
+  pairs: dict[int, list[tuple[int, int]]] = {}
+  for e in bad:
+    a, b = (int(x) for x in uniq[e])
+    fs = faces_of(e)
+    fwd = {g: any(f[g][k] == a and f[g][(k + 1) % 3] == b for k in range(3)) for g in fs}
+    if sum(fwd.values()) * 2 != len(fs):
+      continue
+    chosen = None
+    for c in (a, b):  # connectivity around an end decides, when it matches faces one to one
+      lab = fans_at[c]
+      pp = [(g, h) for g in fs if not fwd[g] for h in fs if fwd[h] and lab[g] == lab[h]]
+      if len(pp) * 2 == len(fs) and len({g for g, _ in pp} | {h for _, h in pp}) == len(fs):
+        chosen = pp
+        break
+    if chosen is None:  # by angle: a face running b→a pairs with the next a→b face
+      axis = _unit(v[b] - v[a])
+      ref = _frame(axis)[:, 0]
+      third = np.array([[x for x in f[g] if x != a and x != b][0] for g in fs])
+      dv = v[third] - v[a]
+      ang = np.arctan2(dv @ np.cross(axis, ref), dv @ ref)
+      srt = [fs[i] for i in np.argsort(ang, kind="stable")]
+      taken: set[int] = set()
+      chosen = []
+      for k, g in enumerate(srt):
+        if not fwd[g]:
+          for m in range(1, len(srt)):
+            h = srt[(k + m) % len(srt)]
+            if fwd[h] and h not in taken:
+              taken.add(h)
+              chosen.append((g, h))
+              break
+    pairs[int(e)] = chosen
+  out = f.copy()
+  verts = list(v)
+  for c, lab in fans_at.items():
+    root = dict(lab)
+
+    def find(x: int) -> int:
+      while root[x] != x:
+        root[x] = root[root[x]]
+        x = root[x]
+      return x
+
+    for g in list(root):
+      root[g] = lab[g]
+    for g0 in lab.values():
+      root.setdefault(g0, g0)
+    for e, pp in pairs.items():
+      if c in uniq[e]:
+        for g, h in pp:
+          root[find(g)] = find(h)
+    fans: dict[int, list[int]] = {}
+    for g in lab:
+      fans.setdefault(find(g), []).append(g)
+    for fan in list(fans.values())[1:]:
+      verts.append(v[c])
+      for g in fan:
+        out[g][f[g] == c] = len(verts) - 1
+  return np.asarray(verts), out
+
+
 def _decimate(v: np.ndarray, f: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
+  """Quadric decimation to about `target` faces (fast-simplification), cleaned and repaired."""
   import fast_simplification
 
   if len(f) > target:
     v, f = fast_simplification.simplify(v, f.astype(np.int32), target_count=int(target))
-  return _clean(np.asarray(v, np.float64), np.asarray(f, np.int64))
+  v, f = _clean(np.asarray(v, np.float64), np.asarray(f, np.int64))
+  return _split_pinches(v, f)
+
+
+def _near_tips(v: np.ndarray, joints: np.ndarray, parents: np.ndarray, jrad, h: float
+               ) -> np.ndarray:
+  """Vertices within a few radii of a leaf joint (fingertips, tail tips, leg ends)."""
+  leaf = np.ones(len(joints), bool)
+  leaf[parents[parents >= 0]] = False
+  leaf &= parents >= 0
+  if not leaf.any():
+    return np.zeros(len(v), bool)
+  r = np.maximum(3.0 * np.asarray(jrad)[leaf], 6.0 * h)
+  return _zone_faces(v, np.arange(len(v))[:, None], joints[leaf], r)
 
 
 def _zone_faces(v: np.ndarray, f: np.ndarray, centres: np.ndarray,
@@ -2178,9 +2500,12 @@ def _zone_faces(v: np.ndarray, f: np.ndarray, centres: np.ndarray,
   """Faces whose centroid lies within radii[j] of some centres[j]."""
   c = v[f].mean(1)
   out = np.zeros(len(f), bool)
+  cc = np.sum(centres * centres, 1)[None, :]
+  r2 = (radii * radii)[None, :]
   for s in range(0, len(c), 20_000):
-    d = np.linalg.norm(c[s:s + 20_000, None, :] - centres[None], axis=2)
-    out[s:s + 20_000] = np.any(d < radii[None], axis=1)
+    x = c[s:s + 20_000]
+    d2 = np.sum(x * x, 1)[:, None] - 2.0 * (x @ centres.T) + cc
+    out[s:s + 20_000] = np.any(d2 < r2, axis=1)
   return out
 
 
@@ -2248,26 +2573,36 @@ def _mesh_character(b: _Builder, cfg: ProceduralConfig, target: int) -> tuple[
     parts, h = _pack(b, cfg)
     v, f = _implicit_surface(parts, h)
     info["marching_cubes_faces"] = int(len(f))
-    budget = max(600, target - rigid_faces)
-    project = lambda x: parts.project(x, 0.5 * h)  # noqa: E731
+    # characters with many (fine) joints get more faces, as artists' meshes do
+    budget = max(600, target - rigid_faces, 70 * J)
+    project = lambda x: parts.project(x, 0.5 * h, iterations=1)  # noqa: E731
     if cfg.remesh == "adaptive":
       has_child = np.zeros(J, bool)
       has_child[parents[parents >= 0]] = True
       jr = np.asarray(b.jrad)
       zj = np.flatnonzero(has_child & (jr > 0))
       centres = joints[zj]
-      radii = np.maximum(cfg.joint_zone * jr[zj], 2.5 * h)
+      # zone: joint_zone limb radii, but at most 40 % of the shortest adjacent bone
+      blen = np.full(J, np.inf)
+      child = np.flatnonzero(parents >= 0)
+      lens = np.linalg.norm(joints[child] - joints[parents[child]], axis=1)
+      np.minimum.at(blen, child, lens)
+      np.minimum.at(blen, parents[child], lens)
+      radii = np.maximum(np.minimum(cfg.joint_zone * jr[zj], 0.4 * blen[zj]), 2.5 * h)
       if len(zj):
         sample = np.arange(0, len(f), max(1, len(f) // 20_000))
         frac = float(_zone_faces(v, f[sample], centres, radii).mean())
       else:
         frac = 0.0
       v, f = _decimate(v, f, max(400, int(budget / (1.0 + 3.3 * frac))))
+      f = _flip_edges(v, f)
       if len(zj):
-        v, f = _refine(v, f, _zone_faces(v, f, centres, radii), project)
+        v, f = _refine(v, f, _zone_faces(v, f, centres, radii),
+                       lambda x: parts.project(x, 0.5 * h, iterations=2))
     else:
       v, f = _decimate(v, f, budget)
-      v = _relax(v, f, project)
+      f = _flip_edges(v, f)
+      v = _relax(v, f, project, iterations=2, keep=_near_tips(v, joints, parents, b.jrad, h))
     v, f = _clean(v, f)
     verts.append(v)
     faces.append(f)
@@ -2287,6 +2622,25 @@ def _mesh_character(b: _Builder, cfg: ProceduralConfig, target: int) -> tuple[
   F = np.concatenate([f + o for f, o in zip(faces, offsets)])
   W = _limit_influences(np.concatenate(weights), cfg.max_influences)
   return V, F, W, info
+
+
+def winding_numbers(mesh: Mesh, points: np.ndarray, chunk: int = 2_000_000) -> np.ndarray:
+  """Generalised winding number of each point with respect to the mesh (Jacobson et al.): 1
+  inside a closed, outward-oriented component, 0 outside, k inside k overlapping components.
+  Robust to overlapping parts and small defects; O(points × faces)."""
+  p = np.asarray(points, np.float64).reshape(-1, 3)
+  tri = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.faces, np.int64)]
+  out = np.zeros(len(p))
+  step = max(1, chunk // max(1, len(tri)))
+  for s in range(0, len(p), step):
+    d = tri[None] - p[s:s + step, None, None, :]          # (n, F, 3, 3)
+    a, b, c = d[:, :, 0], d[:, :, 1], d[:, :, 2]
+    la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
+    det = np.einsum("nfi,nfi->nf", a, np.cross(b, c))
+    den = (la * lb * lc + np.einsum("nfi,nfi->nf", a, b) * lc +
+           np.einsum("nfi,nfi->nf", b, c) * la + np.einsum("nfi,nfi->nf", c, a) * lb)
+    out[s:s + step] = np.arctan2(det, den).sum(1) / (2 * np.pi)
+  return out
 
 
 # ================================================================================ the API
@@ -2327,7 +2681,7 @@ def _build(seed: int, category: str, cfg: ProceduralConfig) -> tuple[_Builder, i
   lo, hi = cfg.faces
   target = int(round(math.exp(rng.uniform(math.log(lo), math.log(hi)))))
   b = _Builder(rng, cfg)
-  b.box_n = int(np.clip(round(math.sqrt(target / 40 / 12)), 2, 8))
+  b.box_n = int(np.clip(round(math.sqrt(target / 30 / 12)), 2, 8))
   _BUILDERS[category](b)
   return b, target
 

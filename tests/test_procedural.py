@@ -1,0 +1,289 @@
+"""Procedural rigged creatures (`jaxskel.data.procedural`) and the rig pictures (`jaxskel.render`).
+
+The spec checks run on every character of a sample over all categories and two seeds: a tree
+skeleton, joints inside the mesh, proper skin weights, closed components, y-up on the ground,
+facing +z, bilateral symmetry with .L/.R pairs.  Determinism is checked down to the bytes.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from jaxskel.data import procedural as P
+from jaxskel.errors import InputError
+from jaxskel.io.meshes import load_mesh
+from jaxskel.io.rig import read_rig_info, tree_problem
+
+SEEDS = (0, 1)
+
+
+@pytest.fixture(scope="module")
+def sample():
+  return {(c, s): P.generate(s, category=c) for c in P.CATEGORIES for s in SEEDS}
+
+
+def _all(sample):
+  return list(sample.values())
+
+
+def test_categories_and_version():
+  assert len(P.CATEGORIES) == len(set(P.CATEGORIES)) == 10
+  assert {"humanoid", "quadruped", "bird", "fish", "snake", "insect", "robot", "blob"} <= set(
+      P.CATEGORIES)
+  assert isinstance(P.GENERATOR_VERSION, str) and P.GENERATOR_VERSION
+
+
+def test_names_and_metadata(sample):
+  for (c, s), ch in sample.items():
+    assert ch.category == c and ch.seed == s
+    assert ch.name == f"{c}_{s:06d}"
+    m = ch.meta
+    assert m["category"] == c and m["seed"] == s
+    assert m["generator_version"] == P.GENERATOR_VERSION
+    assert m["num_joints"] == ch.skeleton.num_joints
+    assert m["num_faces"] == len(ch.mesh.faces) and m["num_vertices"] == len(ch.mesh.vertices)
+    json.dumps(m)  # serialisable as is
+
+
+def test_skeleton_is_a_tree(sample):
+  for ch in _all(sample):
+    sk = ch.skeleton
+    assert tree_problem(sk.parents, sk.num_joints, sk.names) == "", ch.name
+    assert (sk.parents < 0).sum() == 1
+    assert len(set(sk.names)) == sk.num_joints
+    assert all(" " not in n for n in sk.names)
+
+
+def test_joints_inside_mesh(sample):
+  for ch in _all(sample):
+    w = P.winding_numbers(ch.mesh, ch.skeleton.joints)
+    inside = w > 0.5
+    outside = [n for n, ok in zip(ch.skeleton.names, inside) if not ok]
+    assert inside.mean() >= 0.95, f"{ch.name}: joints outside the mesh: {outside}"
+
+
+def test_skin_weights(sample):
+  for ch in _all(sample):
+    W = ch.rig.weights
+    assert W.shape == (len(ch.mesh.vertices), ch.skeleton.num_joints)
+    assert np.all(np.isfinite(W)) and W.min() >= 0.0
+    np.testing.assert_allclose(W.sum(1), 1.0, atol=1e-9, err_msg=ch.name)
+    assert (W > 0).sum(1).max() <= P.ProceduralConfig().max_influences
+    # weights blend near joints: some vertices have two or more influences
+    if ch.category != "robot":
+      assert ((W > 0.05).sum(1) >= 2).mean() > 0.05, ch.name
+
+
+def test_mesh_closed_and_oriented(sample):
+  for ch in _all(sample):
+    f = ch.mesh.faces
+    assert P._open_edges(f) == 0, f"{ch.name}: edges not shared by exactly two faces"
+    assert P._signed_volume(ch.mesh.vertices, f) > 0, ch.name
+    assert 2000 <= len(f) <= 20000, (ch.name, len(f))
+  robots = [ch for ch in _all(sample) if ch.category == "robot"]
+  assert all(ch.meta["num_components"] > 5 for ch in robots)  # rigid parts, separate pieces
+
+
+def test_upright_on_the_ground_facing_z(sample):
+  for ch in _all(sample):
+    v, sk = ch.mesh.vertices, ch.skeleton
+    ext = float(np.ptp(v, axis=0).max())
+    assert abs(v[:, 1].min()) < 1e-9, ch.name                 # standing on y = 0
+    assert abs(v[:, 2].min() + v[:, 2].max()) < 1e-6 * ext     # z extent centred
+    assert sk.joints[:, 1].min() > -0.01 * ext, ch.name
+    assert sk.joints[sk.root, 1] > 0.0
+    fw = ch.meta["forward"]
+    if fw is not None:                                          # the front is at +z
+      back, front = sk.joints[sk.index(fw[0])], sk.joints[sk.index(fw[1])]
+      assert front[2] > back[2] + 0.01 * ext, (ch.name, fw)
+    if ch.category in ("humanoid", "biped", "blob"):            # upright: taller than deep
+      assert np.ptp(v[:, 1]) > np.ptp(v[:, 2])
+
+
+def test_bilateral_symmetry(sample):
+  import trimesh
+
+  for ch in _all(sample):
+    sk, v = ch.skeleton, ch.mesh.vertices
+    ext = float(np.ptp(v, axis=0).max())
+    idx = {n: i for i, n in enumerate(sk.names)}
+    pairs = 0
+    for n, i in idx.items():
+      if n.endswith((".L", ".R")):
+        other = n[:-2] + (".R" if n.endswith(".L") else ".L")
+        assert other in idx, f"{ch.name}: {n} has no mirror joint"
+        mirrored = sk.joints[idx[other]] * (-1.0, 1.0, 1.0)
+        assert np.linalg.norm(sk.joints[i] - mirrored) < 0.03 * ext, (ch.name, n)
+        if n.endswith(".L"):
+          pairs += 1
+          assert sk.joints[i, 0] > -0.01 * ext, (ch.name, n)    # the left side is +x
+      else:
+        assert abs(sk.joints[i, 0]) < 1e-9 * ext, (ch.name, n)  # centre joints on x = 0
+    if ch.category not in ("blob", "snake", "fish"):  # these may have no paired joints
+      assert pairs >= 2, ch.name
+    # the mirrored surface lies on the surface, up to the asymmetries
+    mesh = trimesh.Trimesh(v, ch.mesh.faces, process=False)
+    probe = v[:: max(1, len(v) // 1500)] * (-1.0, 1.0, 1.0)
+    _, d, _ = trimesh.proximity.closest_point(mesh, probe)
+    assert d.mean() < 0.008 * ext, f"{ch.name}: mesh not mirror-symmetric ({d.mean() / ext:.4f})"
+    assert np.percentile(d, 99) < 0.04 * ext, ch.name
+    assert d.max() > 1e-6 * ext  # ... but not exactly (small asymmetries)
+
+
+def test_lbs_deformation_is_smooth(sample):
+  """Rotating a joint by linear blend skinning moves its part and stretches no edge wildly."""
+  for c in ("humanoid", "quadruped", "fish"):
+    ch = sample[(c, 0)]
+    sk, v, f, W = ch.skeleton, ch.mesh.vertices, ch.mesh.faces, ch.rig.weights
+    kids = np.bincount(sk.parents[sk.parents >= 0], minlength=sk.num_joints)
+    # the joint with the most weighted vertices below the root that has children
+    cand = [j for j in range(sk.num_joints) if kids[j] and j != sk.root]
+    j = max(cand, key=lambda j: W[:, j].sum())
+    desc = {j}
+    for k in sk.depth_first_order():
+      if sk.parents[k] in desc:
+        desc.add(int(k))
+    a = np.radians(40.0)
+    R = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    w = W[:, sorted(desc)].sum(1, keepdims=True)
+    moved = (v - sk.joints[j]) @ R.T + sk.joints[j]
+    out = w * moved + (1 - w) * v
+    e0 = np.linalg.norm(v[f[:, 0]] - v[f[:, 1]], axis=1)
+    e1 = np.linalg.norm(out[f[:, 0]] - out[f[:, 1]], axis=1)
+    assert np.max(np.linalg.norm(out - v, axis=1)) > 0.01 * ch.meta["extent"]
+    assert np.percentile(e1 / e0, 99.9) < 3.0, ch.name
+
+
+def test_deterministic_and_byte_identical(tmp_path):
+  for c in ("humanoid", "robot"):
+    a = P.generate(7, category=c)
+    b = P.generate(7, category=c)
+    np.testing.assert_array_equal(a.mesh.vertices, b.mesh.vertices)
+    np.testing.assert_array_equal(a.mesh.faces, b.mesh.faces)
+    np.testing.assert_array_equal(a.rig.weights, b.rig.weights)
+    pa = P.write_character(a, tmp_path / "a")
+    pb = P.write_character(b, tmp_path / "b")
+    assert [p.name for p in pa] == [f"{a.name}.obj", f"{a.name}_rig.txt", f"{a.name}.json"]
+    for x, y in zip(pa, pb):
+      assert x.read_bytes() == y.read_bytes(), x.name
+
+
+def test_different_seeds_differ(sample):
+  for c in P.CATEGORIES:
+    a, b = sample[(c, 0)], sample[(c, 1)]
+    same = (a.skeleton.num_joints == b.skeleton.num_joints and
+            np.allclose(a.skeleton.joints, b.skeleton.joints))
+    assert not same, c
+    assert len(a.mesh.vertices) != len(b.mesh.vertices) or not np.allclose(
+        a.mesh.vertices, b.mesh.vertices)
+
+
+def test_joint_counts_and_fine_parts_vary():
+  for c in P.CATEGORIES:
+    counts = {P.sample_skeleton(s, category=c).num_joints for s in range(10)}
+    assert len(counts) >= (2 if c == "blob" else 3), (c, counts)
+  names = [set(P.sample_skeleton(s, category="humanoid").names) for s in range(12)]
+  with_fingers = sum("index1.L" in n for n in names)
+  assert 0 < with_fingers < len(names)                    # fingers rigged in some only
+  blob = [P.sample_skeleton(s, category="blob").num_joints for s in range(12)]
+  assert min(blob) >= 2 and max(blob) <= 5
+
+
+def test_skeleton_sample_matches_generate(sample):
+  ch = sample[("bird", 1)]
+  sk = P.sample_skeleton(1, category="bird")
+  assert sk.names == ch.skeleton.names
+  np.testing.assert_array_equal(sk.parents, ch.skeleton.parents)
+
+
+def test_files_round_trip(tmp_path, sample):
+  ch = sample[("quadruped", 0)]
+  obj, rig, meta = P.write_character(ch, tmp_path)
+  mesh = load_mesh(obj)
+  assert len(mesh.vertices) == len(ch.mesh.vertices) and len(mesh.faces) == len(ch.mesh.faces)
+  r = read_rig_info(rig, num_vertices=len(mesh.vertices))
+  order = [r.skeleton.index(n) for n in ch.skeleton.names]  # rig_info lists depth-first
+  assert sorted(r.skeleton.names) == sorted(ch.skeleton.names)
+  np.testing.assert_allclose(r.skeleton.joints[order], ch.skeleton.joints, atol=1e-6)
+  parents = [r.skeleton.names[p] if p >= 0 else None for p in r.skeleton.parents[order]]
+  assert parents == [ch.skeleton.names[p] if p >= 0 else None for p in ch.skeleton.parents]
+  np.testing.assert_allclose(r.weights[:, order], ch.rig.weights, atol=1e-5)
+  m = json.loads(meta.read_text())
+  assert m["category"] == "quadruped" and m["seed"] == 0
+  assert m["generator_version"] == P.GENERATOR_VERSION
+
+
+def test_generate_many_resumes(tmp_path, monkeypatch):
+  cfg = P.ProceduralConfig(faces=(1500, 2000))
+  paths = P.generate_many(3, 5, category="robot", out_dir=tmp_path, cfg=cfg)
+  assert len(paths) == 9 and all(p.is_file() for p in paths)
+  assert [p.name for p in paths[::3]] == [f"robot_{P.derive_seed(5, i):06d}.obj"
+                                          for i in range(3)]
+  first = {p: p.read_bytes() for p in paths}
+  paths[4].unlink()  # interrupt: character 1 lost its rig file
+  made = []
+  real = P.generate
+  monkeypatch.setattr(P, "generate", lambda *a, **k: made.append(a) or real(*a, **k))
+  again = P.generate_many(3, 5, category="robot", out_dir=tmp_path, cfg=cfg)
+  assert again == paths and len(made) == 1
+  assert all(p.read_bytes() == first[p] for p in paths)
+  assert not list(tmp_path.glob(".*partial*"))
+
+
+def test_category_from_seed():
+  cats = [P.pick_category(s) for s in range(60)]
+  assert len(set(cats)) >= 7
+  assert P.character_name(3) == f"{P.pick_category(3)}_000003"
+  assert P.sample_skeleton(3).names == P.sample_skeleton(3, category=P.pick_category(3)).names
+
+
+def test_uniform_remeshing_has_no_joint_density_cue():
+  from scipy.spatial import cKDTree
+
+  ratios = {}
+  for mode in ("adaptive", "uniform"):
+    ch = P.generate(2, category="humanoid", cfg=P.ProceduralConfig(remesh=mode))
+    v, f, sk = ch.mesh.vertices, ch.mesh.faces, ch.skeleton
+    kids = np.zeros(sk.num_joints, bool)
+    kids[sk.parents[sk.parents >= 0]] = True
+    e = np.linalg.norm(v[f[:, 0]] - v[f[:, 1]], axis=1)
+    d, _ = cKDTree(sk.joints[kids]).query((v[f[:, 0]] + v[f[:, 1]]) / 2)
+    ext = ch.meta["extent"]
+    ratios[mode] = np.median(e[d < 0.03 * ext]) / np.median(e[d > 0.08 * ext])
+    assert ch.meta["remesh"] == mode
+  assert ratios["adaptive"] < 0.85 * ratios["uniform"], ratios
+
+
+def test_bad_arguments():
+  with pytest.raises(InputError, match="unknown category"):
+    P.generate(0, category="dragon")
+  with pytest.raises(InputError, match="non-negative"):
+    P.generate(-1)
+  with pytest.raises(InputError, match="remesh"):
+    P.ProceduralConfig(remesh="quads")
+  with pytest.raises(InputError):
+    P.ProceduralConfig(faces=(5000, 100))
+
+
+def test_render_gallery(tmp_path, sample):
+  from matplotlib.figure import Figure
+
+  from jaxskel import render
+
+  out = tmp_path / "g.png"
+  render.gallery([sample[("humanoid", 0)], sample[("fish", 0)]], out, columns=2, dpi=40,
+                 title="test")
+  data = out.read_bytes()
+  assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 2000
+  fig = Figure()
+  ax = fig.add_subplot()
+  ch = sample[("robot", 0)]
+  render.draw_rig(ax, ch.mesh, ch.skeleton, view="side", weights=ch.rig.weights)
+  render.draw_rig(ax, ch.mesh, None, view=(20.0, 10.0))
+  # the front view looks along -z: +x (the character's left) is on the picture's right
+  R = render.view_matrix("front")
+  np.testing.assert_allclose(R @ [1.0, 0.0, 0.0], [1.0, 0.0, 0.0], atol=1e-12)
+  np.testing.assert_allclose(R @ [0.0, 0.0, 1.0], [0.0, 0.0, 1.0], atol=1e-12)
