@@ -23,6 +23,7 @@ are augmented.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import glob
 import hashlib
 import io
@@ -90,18 +91,43 @@ def _folder_item(obj: Path, source: str) -> Item | None:
     except (OSError, json.JSONDecodeError):
       meta = {}
   name = obj.stem
-
-  def load():
-    if not rig_path.exists():
-      raise InputError(obj, f"no rig file {rig_path.name} beside it (unrigged)")
-    mesh = meshes.load_mesh(obj, cfg=meshes.LoadConfig(weld=False, drop_degenerate=False))
-    r = rig.read_rig_info(rig_path, num_vertices=len(mesh.vertices))
-    return mesh, r
+  load = functools.partial(_load_obj_rig, str(obj), str(rig_path))
 
   identity = str(meta.get("identity") or (f"makehuman_body_{meta['seed']}" if meta.get(
       "source") == "makehuman" and "seed" in meta else name))
   return Item(name, identity, str(meta.get("category", "unknown")), str(meta.get("source", source)),
               load, meta)
+
+
+def _load_obj_rig(obj: str, rig_path: str):
+  """Loads NAME.obj with its rig_info (vertex order kept so the skin lines match)."""
+  from jaxskel.io import meshes, rig
+
+  if not os.path.exists(rig_path):
+    raise InputError(obj, f"no rig file {os.path.basename(rig_path)} beside it (unrigged)")
+  mesh = meshes.load_mesh(obj, cfg=meshes.LoadConfig(weld=False, drop_degenerate=False))
+  return mesh, rig.read_rig_info(rig_path, num_vertices=len(mesh.vertices))
+
+
+def _load_gltf(path: str):
+  from jaxskel.io import gltf
+
+  mesh, r, _ = gltf.import_rig(path, clean=True)
+  return mesh, r
+
+
+def _load_procedural(seed: int, category: str | None):
+  from jaxskel.data import procedural
+
+  ch = procedural.generate(seed, category=category)
+  return ch.mesh, ch.rig, {"category": ch.category}
+
+
+def _load_makehuman(body: int, rig: str):
+  from jaxskel.data import makehuman
+
+  ch = makehuman.generate(body, rig=rig)
+  return ch.mesh, ch.rig
 
 
 def folder_items(directory: str | os.PathLike, source: str = "folder") -> list[Item]:
@@ -131,12 +157,7 @@ def rignet_items(directory: str | os.PathLike) -> list[Item]:
   out = []
   for obj in sorted((d / "obj").glob("*.obj")):
     rig_path = d / "rig_info" / f"{obj.stem}.txt"
-
-    def load(obj=obj, rig_path=rig_path):
-      if not rig_path.exists():
-        raise InputError(obj, "no rig_info file (unrigged)")
-      mesh = meshes.load_mesh(obj, cfg=meshes.LoadConfig(weld=False, drop_degenerate=False))
-      return mesh, rig.read_rig_info(rig_path, num_vertices=len(mesh.vertices))
+    load = functools.partial(_load_obj_rig, str(obj), str(rig_path))
 
     meta = {"split": split_of[obj.stem]} if obj.stem in split_of else {}
     out.append(Item(f"rignet_{obj.stem}", f"rignet_{obj.stem}", "rignet", "rignet", load, meta))
@@ -151,11 +172,7 @@ def gltf_items(directory: str | os.PathLike) -> list[Item]:
     raise InputError(d, "not a directory")
   out = []
   for p in sorted(list(d.glob("*.glb")) + list(d.glob("*.gltf"))):
-
-    def load(p=p):
-      mesh, r, _ = gltf.import_rig(p, clean=True)
-      return mesh, r
-
+    load = functools.partial(_load_gltf, str(p))
     out.append(Item(p.stem, p.stem, "gltf", "gltf", load))
   return out
 
@@ -166,10 +183,7 @@ def procedural_items(n: int, seed: int, category: str | None = None) -> list[Ite
   out = []
   for i in range(n):
     s = procedural.derive_seed(seed, i)
-
-    def load(s=s):
-      ch = procedural.generate(s, category=category)
-      return ch.mesh, ch.rig, {"category": ch.category}
+    load = functools.partial(_load_procedural, s, category)
 
     out.append(Item(f"procedural_{s}", f"procedural_{s}", category or "procedural",
                     "procedural", load, {"seed": s}))
@@ -184,11 +198,7 @@ def makehuman_items(n: int, seed: int, rig: str | None = None) -> list[Item]:
   for i in range(n):
     body = seed + i
     for r in rigs:
-
-      def load(body=body, r=r):
-        ch = makehuman.generate(body, rig=r)
-        return ch.mesh, ch.rig
-
+      load = functools.partial(_load_makehuman, body, r)
       out.append(Item(makehuman.character_name(r, body), f"makehuman_body_{body}", "humanoid",
                       "makehuman", load, {"seed": body, "rig": r}))
   return out
