@@ -602,6 +602,24 @@ def build_parser() -> argparse.ArgumentParser:
   return parser
 
 
+def enable_compilation_cache() -> None:
+  """XLA programs (the feature kernels, the network) are compiled once per machine, not once per
+  process: a persistent cache under ``$JAXSKEL_CACHE/jax`` (default ``~/.cache/jaxskel/jax``)."""
+  import jax
+
+  if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    return
+  base = os.environ.get("JAXSKEL_CACHE") or os.path.join(os.path.expanduser("~"), ".cache",
+                                                          "jaxskel")
+  try:
+    os.makedirs(os.path.join(base, "jax"), exist_ok=True)
+  except OSError:
+    return  # a read-only home: run without the cache
+  jax.config.update("jax_compilation_cache_dir", os.path.join(base, "jax"))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+  jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
   parser = build_parser()
   try:
@@ -609,6 +627,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if unknown and not getattr(args, "allow_unknown", False):
       parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     args.unknown = unknown
+    if args.command not in ("info", "convert", "bind"):
+      enable_compilation_cache()
     return int(args.run(args) or 0)
   except SystemExit as e:
     return int(e.code or 0) if not isinstance(e.code, str) else _fail(e.code)

@@ -32,17 +32,23 @@ def numpy_rng(key) -> np.random.Generator:
 def prepare_mesh(vertices: np.ndarray, faces: np.ndarray, *, cfg: FeatureConfig,
                  path: str | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
   """Checks a raw mesh and cleans it for feature extraction: `check_mesh` (weld, drop
-  degenerate faces, size limits), duplicate faces removed, inside-out closed components flipped.
+  degenerate faces, size limits), duplicate faces removed, winding made consistent across
+  manifold edges (`geometry.make_winding_consistent`), inside-out closed components flipped.
   Raises a one-line `InputError` for an empty, flat (coplanar: no volume) or single-triangle
   mesh.  Returns (vertices, faces, notes)."""
   try:
-    mesh = check_mesh(vertices, faces, path=path,
-                      cfg=LoadConfig(max_faces=cfg.max_faces, max_vertices=cfg.max_vertices))
+    with np.errstate(over="ignore", invalid="ignore"):  # absurd coordinates: refused below
+      mesh = check_mesh(vertices, faces, path=path,
+                        cfg=LoadConfig(max_faces=cfg.max_faces, max_vertices=cfg.max_vertices))
   except InputError:
     raise
-  except Exception as e:  # malformed arrays
-    raise InputError(path, f"not a triangle mesh: {e}") from None
+  except (TypeError, ValueError) as e:  # arrays that are not N × 3 / M × 3
+    raise InputError(path, f"not a triangle mesh: {str(e).splitlines()[0][:200]}") from None
   v, f = mesh.vertices, geometry.dedupe_faces(mesh.faces)
+  with np.errstate(over="ignore", invalid="ignore"):
+    span = np.ptp(v, axis=0)
+  if not np.all(np.isfinite(span)):
+    raise InputError(path, "the vertex coordinates span more than the floating-point range")
   duplicates = len(mesh.faces) - len(f)
   if len(f) == 1:
     raise InputError(path, "the mesh is a single triangle: it has no volume")
@@ -52,9 +58,10 @@ def prepare_mesh(vertices: np.ndarray, faces: np.ndarray, *, cfg: FeatureConfig,
   if len(sv) < 3 or sv[0] <= 0 or sv[2] <= FLAT_TOLERANCE * sv[0]:
     raise InputError(path, f"the mesh is flat (all {len(used)} vertices lie in one plane): it "
                      "has no volume")
+  f, flipped_faces = geometry.make_winding_consistent(f)
   f, flipped = geometry.orient_closed_components(v, f)
   return v, f, {"faces": int(len(f)), "duplicate_faces": int(duplicates),
-                "flipped_components": flipped}
+                "flipped_faces": flipped_faces, "flipped_components": flipped}
 
 
 def extract_timed(vertices: np.ndarray, faces: np.ndarray, *, cfg: FeatureConfig = FeatureConfig(),
@@ -73,18 +80,17 @@ def extract_timed(vertices: np.ndarray, faces: np.ndarray, *, cfg: FeatureConfig
   times["sdf"] = time.perf_counter() - t0
 
   t0 = time.perf_counter()
-  samples = surface.sample_surface(vn, f, grid=grid, sdf=dist.sdf, cfg=cfg, rng=rng)
+  samples = surface.sample_surface(vn, f, grid=grid, distance=dist, cfg=cfg, rng=rng)
   surf = surface.surface_voxels(samples, grid=grid)
   edge = surface.mean_edge_length(vn, f)
   times["sampling"] = time.perf_counter() - t0
 
   t0 = time.perf_counter()
-  k1, k2 = surface.principal_curvatures(samples, grid=grid, mean_edge=edge, cfg=cfg, rng=rng)
+  k1, k2 = surface.principal_curvatures(samples, grid=grid, cfg=cfg)
   times["curvature"] = time.perf_counter() - t0
 
   t0 = time.perf_counter()
-  diameter, engine = lsd.shape_diameter(vn, f, samples, grid=grid, distance=dist, cfg=cfg,
-                                        rng=rng)
+  diameter, engine = lsd.shape_diameter(vn, f, samples, grid=grid, distance=dist, cfg=cfg)
   times["lsd"] = time.perf_counter() - t0
 
   t0 = time.perf_counter()

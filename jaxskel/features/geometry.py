@@ -15,8 +15,22 @@ import scipy.sparse.csgraph
 def dedupe_faces(faces: np.ndarray) -> np.ndarray:
   """Drops faces that repeat another face's vertex set (either orientation), keeping the first."""
   f = np.asarray(faces, np.int64)
-  _, first = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+  if len(f) == 0:
+    return f
+  s = np.sort(f, axis=1)
+  m = int(f.max()) + 1
+  key = (s[:, 0] * m + s[:, 1]) * m + s[:, 2] if m < 2 ** 21 else None
+  if key is None:
+    _, first = np.unique(s, axis=0, return_index=True)
+  else:
+    _, first = np.unique(key, return_index=True)
   return f[np.sort(first)]
+
+
+def _edge_keys(pairs: np.ndarray, num_vertices: int) -> np.ndarray:
+  """One int64 per undirected edge (vertex pairs, either order)."""
+  lo, hi = np.minimum(pairs[:, 0], pairs[:, 1]), np.maximum(pairs[:, 0], pairs[:, 1])
+  return lo * num_vertices + hi
 
 
 def face_components(faces: np.ndarray, num_vertices: int) -> np.ndarray:
@@ -33,6 +47,44 @@ def face_components(faces: np.ndarray, num_vertices: int) -> np.ndarray:
   return comp.reshape(-1)
 
 
+def make_winding_consistent(faces: np.ndarray) -> tuple[np.ndarray, int]:
+  """Flips faces so that every manifold edge (shared by exactly two faces) is traversed in
+  opposite directions by its two faces, keeping in each orientable patch the orientation that
+  most of its faces already have.  Non-orientable patches are left alone.
+
+  A graph on (face, flipped?) pairs links the states that agree across each manifold edge; its
+  connected components come in mirror pairs, one per patch, and the larger-by-unflipped-faces
+  member of each pair is kept.  Returns (faces, number of faces flipped)."""
+  f = np.asarray(faces, np.int64)
+  m = len(f)
+  directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+  owner = np.tile(np.arange(m), 3)
+  nv = int(f.max()) + 1 if m else 1
+  _, inv, counts = np.unique(_edge_keys(directed, nv), return_inverse=True, return_counts=True)
+  inv = inv.reshape(-1)
+  manifold = counts[inv] == 2
+  order = np.argsort(inv, kind="stable")
+  order = order[manifold[order]]
+  a, b = order[0::2], order[1::2]  # the two half-edges of each manifold edge
+  fa, fb = owner[a], owner[b]
+  same_dir = directed[a, 0] == directed[b, 0]  # same direction: inconsistent
+  ok = fa != fb
+  fa, fb, same_dir = fa[ok], fb[ok], same_dir[ok]
+  # node 2i: face i as is; node 2i + 1: face i flipped
+  src = np.concatenate([2 * fa, 2 * fa + 1])
+  dst = np.concatenate([2 * fb + same_dir, 2 * fb + 1 - same_dir])
+  g = scipy.sparse.coo_matrix((np.ones(len(src), np.int8), (src, dst)), shape=(2 * m, 2 * m))
+  _, labels = scipy.sparse.csgraph.connected_components(g, directed=False)
+  l0, l1 = labels[0::2], labels[1::2]
+  keep_count = np.bincount(l0, minlength=labels.max() + 1)
+  score0 = keep_count[l0] * (2 * m + 1) - l0
+  score1 = keep_count[l1] * (2 * m + 1) - l1
+  flip = (l0 != l1) & (score1 > score0)
+  out = f.copy()
+  out[flip] = out[flip][:, ::-1]
+  return out, int(flip.sum())
+
+
 def orient_closed_components(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int]:
   """Flips every closed component (each edge in exactly two of its faces) whose signed volume is
   negative, i.e. that is inside out.  Open components are left alone: their volume has no sign.
@@ -44,9 +96,9 @@ def orient_closed_components(vertices: np.ndarray, faces: np.ndarray) -> tuple[n
   f = np.asarray(faces, np.int64)
   comp = face_components(f, len(v))
   ncomp = int(comp.max()) + 1
-  edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+  edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
   ecomp = np.tile(comp, 3)
-  _, inv, counts = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+  _, inv, counts = np.unique(_edge_keys(edges, len(v)), return_inverse=True, return_counts=True)
   edge_ok = counts[inv.reshape(-1)] == 2
   closed = np.bincount(ecomp, weights=~edge_ok, minlength=ncomp) == 0
   centre = v.mean(0)
@@ -168,30 +220,122 @@ def _band_chunk(tris, lo, ids, best_d2, best_id, *, k, n, band):
   return jnp.where(better, cmin, best_d2), jnp.where(better, carg, best_id)
 
 
-def band_distances(tris_vox: np.ndarray, *, n: int, band: float, max_edge: float = 1.5,
-                   chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+@functools.partial(jax.jit, static_argnames=("n", "band"))
+def _band_pairs(tris, vox, best_d2, best_id, *, n, band):
+  """Explicit (voxel, triangle) pairs: tris (9, P) corners, vox (4, P) int32: voxel x, y, z and
+  the triangle id (-1 = padding).  Same running (min, argmin) update as `_band_chunk`."""
+  p = tuple(vox[i].astype(jnp.float32) for i in range(3))
+  a, b, c = (tuple(tris[3 * j + k] for k in range(3)) for j in range(3))
+  q = closest_point_triangle(p, a, b, c)
+  d2 = (p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2
+  ok = (vox[3] >= 0) & (d2 <= band * band)
+  for i in range(3):
+    ok = ok & (vox[i] >= 0) & (vox[i] < n)
+  flat = jnp.where(ok, (vox[0] * n + vox[1]) * n + vox[2], n ** 3)
+  cmin = jnp.full(n ** 3, jnp.inf, jnp.float32).at[flat].min(d2, mode="drop")
+  big = jnp.iinfo(jnp.int32).max
+  cand = jnp.where(d2 <= cmin[jnp.minimum(flat, n ** 3 - 1)], vox[3], big)
+  carg = jnp.full(n ** 3, big, jnp.int32).at[flat].min(cand, mode="drop")
+  better = cmin < best_d2
+  return jnp.where(better, cmin, best_d2), jnp.where(better, carg, best_id)
+
+
+def slab_pairs(tris_vox: np.ndarray, ids: np.ndarray, *, n: int, band: float,
+               max_pairs: int = 1 << 20):
+  """Yields (voxel (P × 3) int64, triangle id (P,)) chunks: for each triangle, the voxel centres
+  within `band` of its plane above its bounding box grown by `band` (along the normal's
+  dominant axis), a superset of the voxels within `band` of the triangle.  For large triangles
+  this is far smaller than boxes around subdivided pieces."""
+  t = np.asarray(tris_vox, np.float64)
+  nrm = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+  nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+  w_ax = np.argmax(np.abs(nrm), axis=1)
+  u_ax, v_ax = (w_ax + 1) % 3, (w_ax + 2) % 3
+  r = np.arange(len(t))
+  lo = np.maximum(np.ceil(t.min(axis=1) - band), 0).astype(np.int64)
+  hi = np.minimum(np.floor(t.max(axis=1) + band), n - 1).astype(np.int64)
+  nu = np.maximum(hi[r, u_ax] - lo[r, u_ax] + 1, 0)
+  nv = np.maximum(hi[r, v_ax] - lo[r, v_ax] + 1, 0)
+  nw_abs = np.abs(nrm[r, w_ax])
+  half = band / nw_abs  # half-thickness of the slab along w
+  depth = (np.floor(2 * half) + 1).astype(np.int64) + 1
+  per_tri = nu * nv * depth
+  cum = np.cumsum(per_tri)
+  start = 0
+  while start < len(t):
+    base = cum[start - 1] if start else 0
+    stop = max(int(np.searchsorted(cum, base + max_pairs, side="right")), start + 1)
+    cols = nu[start:stop] * nv[start:stop]
+    ti = np.repeat(np.arange(start, stop), cols)
+    if len(ti):
+      local = np.arange(len(ti)) - np.repeat(np.cumsum(cols) - cols, cols)
+      cu = lo[ti, u_ax[ti]] + local // nv[ti]
+      cv = lo[ti, v_ax[ti]] + local % nv[ti]
+      # plane: n · (x - a) = 0  ->  w at column (cu, cv)
+      a = t[ti, 0]
+      nt = nrm[ti]
+      wu, wv, ww = (np.take_along_axis(nt, ax[ti][:, None], 1)[:, 0]
+                    for ax in (u_ax, v_ax, w_ax))
+      au, av, aw = (np.take_along_axis(a, ax[ti][:, None], 1)[:, 0]
+                    for ax in (u_ax, v_ax, w_ax))
+      w_plane = aw - (wu * (cu - au) + wv * (cv - av)) / ww
+      w0 = np.ceil(w_plane - half[ti]).astype(np.int64)
+      w0 = np.maximum(w0, lo[ti, w_ax[ti]])
+      dep = depth[ti]
+      tj = np.repeat(np.arange(len(ti)), dep)
+      k = np.arange(len(tj)) - np.repeat(np.cumsum(dep) - dep, dep)
+      w = w0[tj] + k
+      keep = w <= hi[ti[tj], w_ax[ti[tj]]]
+      tj, w = tj[keep], w[keep]
+      vox = np.empty((len(tj), 3), np.int64)
+      tt = ti[tj]
+      vox[np.arange(len(tj)), u_ax[tt]] = cu[tj]
+      vox[np.arange(len(tj)), v_ax[tt]] = cv[tj]
+      vox[np.arange(len(tj)), w_ax[tt]] = w
+      yield vox, ids[tt]
+    start = stop
+
+
+def band_distances(tris_vox: np.ndarray, *, n: int, band: float, small_extent: float = 0.999,
+                   chunk: int = 4096, pair_chunk: int = 1 << 18) -> tuple[np.ndarray, np.ndarray]:
   """Exact squared distances (voxel units) from voxel centres to the nearest triangle, for every
   voxel within `band` voxels of the surface, and that triangle's index.
 
   tris_vox: T × 3 × 3 triangle corners in voxel coordinates (voxel centres at integers).
-  Returns (d2, tri) of shape (n³,): d2 is exact where d2 <= band², inf elsewhere; tri is the
-  nearest triangle's index (int32) where d2 is finite.
+  Triangles whose bounding box is under a voxel wide get a fixed box of voxels (one jitted
+  kernel over many triangles); larger ones their slab of voxels near their plane
+  (`slab_pairs`).  Returns (d2, tri) of shape (n³,): d2 is exact where d2 <= band², inf
+  elsewhere; tri is the nearest triangle's index (int32) where d2 is finite.
   """
   t = np.asarray(tris_vox, np.float64)
-  sub, ids = subdivide_to_edge(t, np.arange(len(t), dtype=np.int32), max_edge)
-  k = int(np.floor(max_edge + 2 * band)) + 1
-  lo = np.ceil(sub.min(axis=1) - band).astype(np.int32)
+  ids = np.arange(len(t), dtype=np.int32)
+  extent = (t.max(axis=1) - t.min(axis=1)).max(axis=1)
+  small = extent <= small_extent
   best_d2 = jnp.full(n ** 3, jnp.inf, jnp.float32)
   best_id = jnp.full(n ** 3, -1, jnp.int32)
-  sub32 = sub.astype(np.float32)
-  for s in range(0, len(sub), chunk):
-    e = min(s + chunk, len(sub))
+  st, sid = t[small].astype(np.float32), ids[small]
+  k = int(np.floor(small_extent + 2 * band)) + 1
+  lo = np.ceil(st.min(axis=1) - band).astype(np.int32) if len(st) else np.zeros((0, 3), np.int32)
+  for s in range(0, len(st), chunk):
+    e = min(s + chunk, len(st))
     tri_c = np.zeros((chunk, 3, 3), np.float32)
     lo_c = np.zeros((chunk, 3), np.int32)
     id_c = np.full(chunk, -1, np.int32)
-    tri_c[: e - s], lo_c[: e - s], id_c[: e - s] = sub32[s:e], lo[s:e], ids[s:e]
+    tri_c[: e - s], lo_c[: e - s], id_c[: e - s] = st[s:e], lo[s:e], sid[s:e]
     best_d2, best_id = _band_chunk(tri_c, lo_c, id_c, best_d2, best_id, k=k, n=n,
                                    band=float(band))
+  big = ~small
+  if big.any():
+    table = triangle_table(t)
+    for vox, tid in slab_pairs(t[big], ids[big], n=n, band=band, max_pairs=pair_chunk):
+      for s in range(0, len(tid), pair_chunk):
+        e = min(s + pair_chunk, len(tid))
+        vx = np.full((4, pair_chunk), -1, np.int32)
+        vx[:3, : e - s] = vox[s:e].T
+        vx[3, : e - s] = tid[s:e]
+        tr = np.zeros((9, pair_chunk), np.float32)
+        tr[:, : e - s] = np.take(table, tid[s:e], axis=1)
+        best_d2, best_id = _band_pairs(tr, vx, best_d2, best_id, n=n, band=float(band))
   return np.asarray(best_d2), np.asarray(best_id)
 
 
@@ -223,7 +367,13 @@ def ray_triangle(origins: np.ndarray, dirs: np.ndarray, table: TriangleTable, tr
   """Möller-Trumbore in float64: distance t along each ray (origins, dirs: M × 3) to triangle
   `tri` (M,) of `table`; inf where it misses or t <= 0.  Triangles are closed and widened by
   `eps` in barycentric terms, so that a ray through a shared edge or vertex hits at least one of
-  the triangles there (a double hit is harmless to a first-hit query)."""
+  the triangles there (a double hit is harmless to a first-hit query).  Works in cache-sized
+  blocks (numpy temporaries of a few million elements are memory-bound)."""
+  block = 1 << 15
+  if len(tri) > block:
+    return np.concatenate([ray_triangle(origins[s:s + block], dirs[s:s + block], table,
+                                        tri[s:s + block], eps)
+                           for s in range(0, len(tri), block)])
   ox, oy, oz = origins[:, 0], origins[:, 1], origins[:, 2]
   dx, dy, dz = dirs[:, 0], dirs[:, 1], dirs[:, 2]
   e1x, e1y, e1z = (c[tri] for c in table.e1)
@@ -243,9 +393,9 @@ def ray_triangle(origins: np.ndarray, dirs: np.ndarray, table: TriangleTable, tr
 
 @functools.partial(jax.jit, static_argnames=("n",))
 def _sweep_x(feet, *, n: int):
-  """One closest-point sweep along +x: every voxel takes the best of its own foot point and those
-  of the 9 voxels of the previous x slice (3 × 3 around it).  feet: (4, N, N, N), channels x, y,
-  z (voxel units) and the source triangle (carried along)."""
+  """Closest-point sweeps along +x then -x: every voxel takes the best of its own foot point and
+  those of the 9 voxels of the previous x slice (3 × 3 around it).  feet: (4, N, N, N),
+  channels x, y, z (voxel units) and the source triangle (carried along)."""
   jj, kk = jnp.meshgrid(jnp.arange(n, dtype=jnp.float32), jnp.arange(n, dtype=jnp.float32),
                         indexing="ij")
 
@@ -265,30 +415,25 @@ def _sweep_x(feet, *, n: int):
     return best, best
 
   init = jnp.full((4, n, n), jnp.inf, jnp.float32)
-  _, out = jax.lax.scan(step, init, (jnp.moveaxis(feet, 1, 0), jnp.arange(n)))
+  xs = (jnp.moveaxis(feet, 1, 0), jnp.arange(n))
+  _, out = jax.lax.scan(step, init, xs)
+  _, out = jax.lax.scan(step, init, (out, jnp.arange(n)), reverse=True)
   return jnp.moveaxis(out, 0, 1)
 
 
 def sweep_closest_points(feet: np.ndarray, *, n: int, rounds: int = 1) -> np.ndarray:
   """Refines per-voxel closest surface points by `rounds` of six directional sweeps (vector
   propagation in the manner of Danielsson's EDT).  feet: (4, N, N, N) float32: x, y, z of the
-  foot point in voxel units (inf = unknown) and its triangle index.  One compiled sweep serves
-  all six directions: the volume is permuted and mirrored so that each runs along +x."""
+  foot point in voxel units (inf = unknown) and its triangle index.  One compiled function
+  sweeps x both ways; the volume is permuted so that each axis takes its turn as x."""
   f = np.asarray(feet, np.float32)
   for _ in range(rounds):
     for axis in range(3):
-      for reverse in (False, True):
-        perm = [axis] + [a for a in range(3) if a != axis]
-        g = np.transpose(f, [0] + [1 + a for a in perm])[perm + [3]]
-        if reverse:
-          g = g[:, ::-1].copy()
-          g[0] = (n - 1) - g[0]
-        g = np.array(_sweep_x(g, n=n))
-        if reverse:
-          g = g[:, ::-1]
-          g[0] = (n - 1) - g[0]
-        inv = np.argsort(perm)
-        f = np.ascontiguousarray(np.transpose(g[list(inv) + [3]], [0] + [1 + a for a in inv]))
+      perm = [axis] + [a for a in range(3) if a != axis]
+      inv = list(np.argsort(perm))
+      g = np.ascontiguousarray(np.transpose(f, [0] + [1 + a for a in perm])[perm + [3]])
+      g = np.asarray(_sweep_x(g, n=n))
+      f = np.ascontiguousarray(np.transpose(g[inv + [3]], [0] + [1 + a for a in inv]))
   return f
 
 
@@ -309,27 +454,64 @@ def _pair_chunk(tris, lo, ids, *, k, n, band):
   return flat.reshape(-1), jnp.broadcast_to(ids[:, None], flat.shape).reshape(-1)
 
 
-def band_triangle_lists(tris_vox: np.ndarray, *, n: int, band: float, max_edge: float = 1.5,
-                        chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+def band_triangle_lists(tris_vox: np.ndarray, *, n: int, band: float,
+                        small_extent: float = 0.999, chunk: int = 4096
+                        ) -> tuple[np.ndarray, np.ndarray]:
   """For every voxel, the triangles within `band` voxels of its centre, as CSR
   (offsets (n³ + 1,), triangle ids).  Used by the built-in ray caster."""
   t = np.asarray(tris_vox, np.float64)
-  sub, ids = subdivide_to_edge(t, np.arange(len(t), dtype=np.int32), max_edge)
-  k = int(np.floor(max_edge + 2 * band)) + 1
-  lo = np.ceil(sub.min(axis=1) - band).astype(np.int32)
-  sub32 = sub.astype(np.float32)
-  keys = []
-  for s in range(0, len(sub), chunk):
-    e = min(s + chunk, len(sub))
+  ids = np.arange(len(t), dtype=np.int32)
+  extent = (t.max(axis=1) - t.min(axis=1)).max(axis=1)
+  small = extent <= small_extent
+  st, sid = t[small].astype(np.float32), ids[small]
+  k = int(np.floor(small_extent + 2 * band)) + 1
+  lo = np.ceil(st.min(axis=1) - band).astype(np.int32) if len(st) else np.zeros((0, 3), np.int32)
+  keys = [np.zeros(0, np.int64)]
+  for s in range(0, len(st), chunk):
+    e = min(s + chunk, len(st))
     tri_c = np.zeros((chunk, 3, 3), np.float32)
     lo_c = np.zeros((chunk, 3), np.int32)
     id_c = np.full(chunk, -1, np.int32)
-    tri_c[: e - s], lo_c[: e - s], id_c[: e - s] = sub32[s:e], lo[s:e], ids[s:e]
+    tri_c[: e - s], lo_c[: e - s], id_c[: e - s] = st[s:e], lo[s:e], sid[s:e]
     flat, tid = (np.asarray(x) for x in _pair_chunk(tri_c, lo_c, id_c, k=k, n=n,
                                                     band=float(band)))
     sel = flat < n ** 3
     keys.append(flat[sel].astype(np.int64) * len(t) + tid[sel])
+  if (~small).any():
+    for vox, tid in slab_pairs(t[~small], ids[~small], n=n, band=band):
+      ok = np.all((vox >= 0) & (vox < n), axis=1)
+      vox, tid = vox[ok], tid[ok]
+      q = closest_points(vox.astype(np.float64), t[tid])
+      near = np.sum((q - vox) ** 2, axis=1) <= band * band
+      flat = (vox[near, 0] * n + vox[near, 1]) * n + vox[near, 2]
+      keys.append(flat * len(t) + tid[near])
   key = np.unique(np.concatenate(keys))
   vox, tri = key // len(t), (key % len(t)).astype(np.int32)
   offsets = np.searchsorted(vox, np.arange(n ** 3 + 1))
   return offsets, tri
+
+
+@functools.partial(jax.jit, static_argnames=("n",))
+def _grid_to_triangles(tris, *, n: int):
+  """For every voxel centre (voxel units) and one triangle per voxel (9 × n³ float32: corners
+  a, b, c), the distance and the closest point (4 × n³)."""
+  r = jnp.arange(n, dtype=jnp.float32)
+  p = (r[:, None, None], r[None, :, None], r[None, None, :])  # broadcasting, no integer division
+  t = tris.reshape(9, n, n, n)
+  a, b, c = (tuple(t[3 * j + k] for k in range(3)) for j in range(3))
+  q = closest_point_triangle(p, a, b, c)
+  d = jnp.sqrt((p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2)
+  return jnp.stack([d, q[0], q[1], q[2]]).reshape(4, n ** 3)
+
+
+def triangle_table(tris_vox: np.ndarray) -> np.ndarray:
+  """(9, T) float32, contiguous: corners a, b, c of each triangle, component by component."""
+  return np.ascontiguousarray(np.asarray(tris_vox, np.float32).reshape(-1, 9).T)
+
+
+def grid_to_triangles(table: np.ndarray, tri_of_voxel: np.ndarray, *, n: int) -> np.ndarray:
+  """(4, n³): distance from each voxel centre to the triangle `tri_of_voxel` names for it
+  (voxel units) and the closest point on it.  table: `triangle_table`.  Voxels with index -1
+  get triangle 0."""
+  t = np.take(table, np.maximum(np.asarray(tri_of_voxel).reshape(-1), 0), axis=1)
+  return np.asarray(_grid_to_triangles(t, n=n))

@@ -15,12 +15,14 @@ by sphere tracing on the distance field's guaranteed lower bound.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from jaxskel.errors import InputError
 from jaxskel.features import geometry
 from jaxskel.features.sdf import DistanceField
-from jaxskel.features.surface import SurfaceSamples, voxel_mean
+from jaxskel.features.surface import SurfaceSamples, choose_samples, voxel_mean
 from jaxskel.features.volume import FeatureConfig, Grid
 
 GOLDEN_ANGLE = np.pi * (3 - np.sqrt(5))
@@ -38,15 +40,17 @@ def embree_available() -> bool:
 
 
 def cone_directions(normals_in: np.ndarray, *, rays: int, cone_angle_deg: float,
-                    rng: np.random.Generator) -> np.ndarray:
-  """(S, R, 3) unit directions in a cone around each (unit) direction in `normals_in`."""
+                    phase: np.ndarray) -> np.ndarray:
+  """(S, R, 3) unit directions in a cone around each (unit) direction in `normals_in`, the
+  pattern turned about it by 2π·phase (S,)."""
   half = np.radians(cone_angle_deg) / 2
   i = np.arange(rays) + 0.5
   cos_t = 1 - (1 - np.cos(half)) * i / rays if rays > 1 else np.ones(1)
   sin_t = np.sqrt(np.maximum(0, 1 - cos_t ** 2))
-  phi = GOLDEN_ANGLE * np.arange(rays)[None, :] + rng.random((len(normals_in), 1)) * 2 * np.pi
+  phi = GOLDEN_ANGLE * np.arange(rays)[None, :] + np.asarray(phase)[:, None] * 2 * np.pi
   t1, t2 = geometry.orthonormal_frames(normals_in)
-  d = (sin_t * np.cos(phi))[..., None] * t1[:, None] + (sin_t * np.sin(phi))[..., None] * t2[:, None]
+  d = ((sin_t * np.cos(phi))[..., None] * t1[:, None]
+       + (sin_t * np.sin(phi))[..., None] * t2[:, None])
   d = d + cos_t[None, :, None] * normals_in[:, None]
   return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
@@ -56,22 +60,12 @@ def robust_average(t: np.ndarray) -> np.ndarray:
   the median; NaN where a row has no hit."""
   hit = np.isfinite(t)
   x = np.where(hit, t, np.nan)
-  with np.errstate(invalid="ignore"), np.testing.suppress_warnings() as sup:
-    sup.filter(RuntimeWarning)
+  with np.errstate(invalid="ignore"), warnings.catch_warnings():
+    warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows
     med = np.nanmedian(x, axis=1)
     sd = np.nanstd(x, axis=1)
     keep = hit & (np.abs(x - med[:, None]) <= sd[:, None] + 1e-12 * np.abs(med[:, None]))
     return np.nanmean(np.where(keep, x, np.nan), axis=1)
-
-
-def choose_samples(voxel: np.ndarray, per_voxel: int, rng: np.random.Generator) -> np.ndarray:
-  """Indices of at most `per_voxel` random samples in every voxel."""
-  order = rng.permutation(len(voxel))
-  order = order[np.argsort(voxel[order], kind="stable")]
-  v = voxel[order]
-  first = np.searchsorted(v, v, side="left")
-  rank = np.arange(len(v)) - first
-  return order[rank < per_voxel]
 
 
 def _cast_embree(vertices, faces, origins, dirs):
@@ -85,9 +79,10 @@ def _cast_embree(vertices, faces, origins, dirs):
   hit = tri >= 0
   if hit.any():
     v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces, np.int64)[tri[hit]]
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    nrm = np.cross(b - a, c - a)
+    f = np.asarray(faces, np.int64)
+    normals = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # per face, once
+    ht = tri[hit]
+    nrm, a = normals[ht], v[f[ht, 0]]
     den = np.einsum("ij,ij->i", nrm, dirs[hit])
     num = np.einsum("ij,ij->i", nrm, a - origins[hit])
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -96,7 +91,19 @@ def _cast_embree(vertices, faces, origins, dirs):
   return t
 
 
-def _cast_builtin(tris_vox, origins, dirs, source, *, n, lower, lists, max_steps=None):
+def _cast_builtin(tris_vox, origins, dirs, source, *, n, lower, lists, batch=1 << 16):
+  """First hits (voxel units, inf where none) of rays given in voxel coordinates, in batches
+  of rays small enough for numpy's temporaries to stay in cache (see `_cast_batch`)."""
+  table = geometry.TriangleTable(tris_vox)
+  lower_flat = lower.reshape(-1).astype(np.float64)
+  counts = np.diff(lists[0])
+  return np.concatenate([
+      _cast_batch(table, origins[s:s + batch], dirs[s:s + batch], source[s:s + batch], n=n,
+                  lower_flat=lower_flat, counts=counts, lists=lists)
+      for s in range(0, len(origins), batch)]) if len(origins) else np.zeros(0)
+
+
+def _cast_batch(table, origins, dirs, source, *, n, lower_flat, counts, lists, max_steps=None):
   """First hits (voxel units, inf where none) of rays given in voxel coordinates.
 
   Each step is one of: in a voxel whose cube may touch the surface (it has a triangle list),
@@ -109,10 +116,7 @@ def _cast_builtin(tris_vox, origins, dirs, source, *, n, lower, lists, max_steps
   t = np.zeros(m)
   hit_t = np.full(m, np.inf)
   alive = np.arange(m)
-  lower_flat = lower.reshape(-1).astype(np.float64)
-  counts = np.diff(offsets)
   max_steps = max_steps or 64 * n
-  table = geometry.TriangleTable(tris_vox)
   with np.errstate(divide="ignore", invalid="ignore"):
     inv_d = 1.0 / dirs
   for _ in range(max_steps):
@@ -161,8 +165,8 @@ def _cast_builtin(tris_vox, origins, dirs, source, *, n, lower, lists, max_steps
 
 
 def shape_diameter(vertices: np.ndarray, faces: np.ndarray, samples: SurfaceSamples, *,
-                   grid: Grid, distance: DistanceField, cfg: FeatureConfig,
-                   rng: np.random.Generator) -> tuple[np.ndarray, str]:
+                   grid: Grid, distance: DistanceField, cfg: FeatureConfig
+                   ) -> tuple[np.ndarray, str]:
   """The lsd channel (normalised units) and the name of the ray engine used."""
   engine = cfg.lsd_engine
   if engine == "auto":
@@ -171,12 +175,12 @@ def shape_diameter(vertices: np.ndarray, faces: np.ndarray, samples: SurfaceSamp
     raise InputError(None, "lsd_engine='embree' needs the embreex package (pip install embreex)")
   n = grid.resolution
   h = grid.voxel_size
-  chosen = choose_samples(samples.voxel, cfg.lsd_samples_per_voxel, rng)
+  chosen = choose_samples(samples.voxel, cfg.lsd_samples_per_voxel, samples.rand[:, 1])
   if len(chosen) == 0:
     return np.zeros((n, n, n), np.float32), engine
   inward = -samples.normals[chosen]
   dirs = cone_directions(inward, rays=cfg.lsd_rays, cone_angle_deg=cfg.lsd_cone_angle_deg,
-                         rng=rng)
+                         phase=np.where(samples.rand[chosen, 2] < 1, samples.rand[chosen, 2], 0))
   r = cfg.lsd_rays
   d = dirs.reshape(-1, 3)
   src_face = np.repeat(samples.face[chosen], r)

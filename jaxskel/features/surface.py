@@ -17,7 +17,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.ndimage
 import scipy.spatial
 
 from jaxskel.features import geometry
@@ -26,12 +25,16 @@ from jaxskel.features.volume import FeatureConfig, Grid
 
 class SurfaceSamples(NamedTuple):
   """points (S × 3, normalised units), normals (S × 3, unit, outward), face (S,) the face each
-  sample lies on, voxel (S,) the flat index of the voxel containing it."""
+  sample lies on, voxel (S,) the flat index of the voxel containing it, rand (S × 3) uniform
+  numbers drawn with the sample, which every later random choice about it uses (so that those
+  choices follow the sample under a rigid motion of the mesh; the samples added at voxel
+  centres have rand = 1: never thinned into the curvature support, cone phase 0)."""
 
   points: np.ndarray
   normals: np.ndarray
   face: np.ndarray
   voxel: np.ndarray
+  rand: np.ndarray
 
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -45,28 +48,26 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, n
 def mean_edge_length(vertices: np.ndarray, faces: np.ndarray) -> float:
   """Mean length of the mesh's unique edges."""
   f = np.asarray(faces, np.int64)
-  e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1),
-                axis=0)
   v = np.asarray(vertices, np.float64)
-  return float(np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1).mean())
+  pairs = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+  lo, hi = pairs.min(axis=1), pairs.max(axis=1)
+  key = np.unique(lo * len(v) + hi)
+  a, b = key // len(v), key % len(v)
+  return float(np.linalg.norm(v[a] - v[b], axis=1).mean())
 
 
-def trilinear(volume: np.ndarray, grid: Grid, points: np.ndarray) -> np.ndarray:
-  """Trilinear interpolation of a grid volume at normalised points (nearest value outside)."""
-  idx = grid.point_to_index(points).T
-  return scipy.ndimage.map_coordinates(np.asarray(volume, np.float64), idx, order=1,
-                                       mode="nearest")
-
-
-def sample_surface(vertices: np.ndarray, faces: np.ndarray, *, grid: Grid, sdf: np.ndarray,
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, *, grid: Grid, distance,
                    cfg: FeatureConfig, rng: np.random.Generator) -> SurfaceSamples:
   """Uniform random samples, ``1 / (sample_spacing_voxels · voxel_size)²`` per unit area
   (per-face counts by stochastic rounding, so sampling is unbiased), with outward normals.
+  `distance` is the `DistanceField` of the mesh on `grid`.
 
-  Normals are the face normals, flipped where the SDF says a face is inside out (the point one
-  voxel along the normal is inside and the point one voxel against it outside), so that an
-  isolated flipped face still gets outward normals, inward shape-diameter rays and the right
-  curvature sign.
+  Every voxel whose centre lies within half a voxel of the surface (so the surface crosses it)
+  and that got no random sample gets one at the surface point nearest its centre, so the
+  surface voxels (those with samples) include all of those.
+
+  Normals are the face normals of the cleaned mesh (`prepare_mesh` makes the winding consistent
+  and closed components outward), which the curvature sign and the inward rays rely on.
   """
   v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
   normals, area = face_normals(v, f)
@@ -76,20 +77,33 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, *, grid: Grid, sdf: 
   count = np.floor(expected + rng.random(len(f))).astype(np.int64)
   face = np.repeat(np.arange(len(f)), count)
   r1, r2 = rng.random(len(face)), rng.random(len(face))
+  rand = rng.random((len(face), 3))
   s1 = np.sqrt(r1)
   w0, w1, w2 = 1 - s1, s1 * (1 - r2), s1 * r2
   tri = v[f[face]]
   pts = w0[:, None] * tri[:, 0] + w1[:, None] * tri[:, 1] + w2[:, None] * tri[:, 2]
-  # orientation check per face, at its centroid
-  cen = v[f].mean(axis=1)
-  out = trilinear(sdf, grid, cen + h * normals)
-  inn = trilinear(sdf, grid, cen - h * normals)
-  flip = (out < 0) & (inn > 0)
-  normals = np.where(flip[:, None], -normals, normals)
-  vox = grid.voxel_of(pts)
   n = grid.resolution
-  flat = (vox[:, 0] * n + vox[:, 1]) * n + vox[:, 2]
-  return SurfaceSamples(pts, normals[face], face, flat)
+  flat = _flat_voxel(grid, pts)
+  # voxels the surface crosses near their centre but no random sample landed in
+  sdf = distance.sdf
+  crossed = (np.abs(sdf.reshape(-1)) <= 0.5 * h) & (distance.nearest_face.reshape(-1) >= 0)
+  crossed[flat] = False
+  extra = np.flatnonzero(crossed)
+  if len(extra):
+    ef = distance.nearest_face.reshape(-1)[extra].astype(np.int64)
+    centres = grid.index_to_point(np.stack(np.unravel_index(extra, (n, n, n)), 1))
+    ep = geometry.closest_points(centres, v[f[ef]])
+    pts = np.concatenate([pts, ep])
+    face = np.concatenate([face, ef])
+    flat = np.concatenate([flat, extra])
+    rand = np.concatenate([rand, np.ones((len(extra), 3))])
+  return SurfaceSamples(pts, normals[face], face, flat, rand)
+
+
+def _flat_voxel(grid: Grid, points: np.ndarray) -> np.ndarray:
+  vox = grid.voxel_of(points)
+  n = grid.resolution
+  return (vox[:, 0] * n + vox[:, 1]) * n + vox[:, 2]
 
 
 def surface_voxels(samples: SurfaceSamples, *, grid: Grid) -> np.ndarray:
@@ -109,92 +123,95 @@ def voxel_mean(values: np.ndarray, voxel: np.ndarray, *, grid: Grid,
   return np.where(c > 0, s / np.where(c > 0, c, 1), 0.0).reshape(n, n, n).astype(np.float32)
 
 
-@functools.partial(jax.jit, static_argnames=("cos_max",))
-def _fit_curvatures(p, n, q, qn, *, cos_max):
-  """Batched quadratic patch fits.  p, n: (S, 3) sample and unit outward normal; q, qn: (S, K, 3)
-  its neighbours and their normals.  Returns (k1, k2, ok) of shape (S,)."""
+def fit_patch(p, n, q, qn, cos_max):
+  """One quadratic patch fit.  p, n (3,): the sample and its unit outward normal; q, qn (K, 3):
+  its neighbours and their normals.  Returns (k1, k2, ok): the principal curvatures of the fitted
+  height field w(u, v) = a u² + b uv + c v² + d u + e v + f at the sample (positive where
+  convex) and whether the fit had at least 6 weighted neighbours."""
   t1, t2 = geometry.orthonormal_frames(n, xp=jnp)
-  d = q - p[:, None, :]
+  d = q - p
   dist = jnp.linalg.norm(d, axis=-1)
-  r = jnp.max(dist, axis=1) * 1.0001 + 1e-12
-  u = jnp.einsum("skc,sc->sk", d, t1) / r[:, None]
-  v = jnp.einsum("skc,sc->sk", d, t2) / r[:, None]
-  w = jnp.einsum("skc,sc->sk", d, n) / r[:, None]
-  wt = jnp.clip(1 - (dist / r[:, None]) ** 2, 0, 1) ** 2
-  wt = wt * (jnp.einsum("skc,sc->sk", qn, n) > cos_max)
-  A = jnp.stack([u * u, u * v, v * v, u, v, jnp.ones_like(u)], axis=-1)  # (S, K, 6)
-  M = jnp.einsum("ski,sk,skj->sij", A, wt, A)
-  rhs = jnp.einsum("ski,sk,sk->si", A, wt, w)
-  lam = 1e-6 * (jnp.trace(M, axis1=1, axis2=2) / 6 + 1e-12)
-  M = M + lam[:, None, None] * jnp.eye(6)
-  x = jnp.linalg.solve(M, rhs[..., None])[..., 0]
-  fuu, fuv, fvv = 2 * x[:, 0] / r, x[:, 1] / r, 2 * x[:, 2] / r
-  fu, fv = x[:, 3], x[:, 4]
-  W = 1 + fu * fu + fv * fv
-  sw = jnp.sqrt(W)
-  E, F, G = 1 + fu * fu, fu * fv, 1 + fv * fv
-  L, Mm, N = fuu / sw, fuv / sw, fvv / sw
+  r = jnp.max(dist) * 1.0001 + 1e-12  # coordinates scaled to the patch: well conditioned
+  u, v, w = d @ t1 / r, d @ t2 / r, d @ n / r
+  wt = jnp.clip(1 - (dist / r) ** 2, 0, 1) ** 2 * (qn @ n > cos_max)
+  A = jnp.stack([u * u, u * v, v * v, u, v, jnp.ones_like(u)], axis=-1)  # (K, 6)
+  M = (A * wt[:, None]).T @ A
+  M = M + 1e-6 * (jnp.trace(M) / 6 + 1e-12) * jnp.eye(6)
+  x = jnp.linalg.solve(M, (A * wt[:, None]).T @ w)
+  fuu, fuv, fvv, fu, fv = 2 * x[0] / r, x[1] / r, 2 * x[2] / r, x[3], x[4]
+  sw = jnp.sqrt(1 + fu * fu + fv * fv)
+  E, F, G = 1 + fu * fu, fu * fv, 1 + fv * fv  # first fundamental form
+  L, Mm, N = fuu / sw, fuv / sw, fvv / sw  # second (normal +w)
   det = E * G - F * F
   K = (L * N - Mm * Mm) / det
   H = -(E * N - 2 * F * Mm + G * L) / (2 * det)  # minus: positive where convex
   disc = jnp.sqrt(jnp.maximum(H * H - K, 0))
   k1, k2 = H + disc, H - disc
-  ok = (jnp.sum(wt > 0, axis=1) >= 6) & jnp.isfinite(k1) & jnp.isfinite(k2)
+  ok = (jnp.sum(wt > 0) >= 6) & jnp.isfinite(k1) & jnp.isfinite(k2)
   return jnp.where(ok, k1, 0), jnp.where(ok, k2, 0), ok
 
 
-def _bucket(size: int, quantum: int = 4096) -> int:
-  """Pads batch sizes to a few shapes (powers of two times `quantum`'s multiples), so the jitted
-  fit compiles a handful of times per process, not once per mesh."""
-  if size <= quantum:
-    return quantum
-  return int(2 ** np.ceil(np.log2(size / quantum))) * quantum
+@functools.partial(jax.jit, static_argnames=("cos_max",))
+def _fit_curvatures(p, n, q, qn, *, cos_max):
+  """`fit_patch` over a batch: p, n (S, 3); q, qn (S, K, 3)."""
+  return jax.vmap(fit_patch, in_axes=(0, 0, 0, 0, None))(p, n, q, qn, cos_max)
 
 
-def sample_curvatures(samples: SurfaceSamples, *, grid: Grid, mean_edge: float,
-                      cfg: FeatureConfig, rng: np.random.Generator,
-                      batch: int = 1 << 15) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-  """Principal curvatures (k1 >= k2, 1/normalised units) at every sample, and a validity flag.
+def choose_samples(voxel: np.ndarray, per_voxel: int, rand: np.ndarray) -> np.ndarray:
+  """Indices of at most `per_voxel` samples in every voxel: those with the smallest `rand`."""
+  order = np.lexsort((rand, voxel))
+  v = voxel[order]
+  first = np.searchsorted(v, v, side="left")
+  rank = np.arange(len(v)) - first
+  return order[rank < per_voxel]
+
+
+def sample_curvatures(samples: SurfaceSamples, *, grid: Grid, cfg: FeatureConfig,
+                      query: np.ndarray | None = None, batch: int = 1 << 14
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """Principal curvatures (k1 >= k2, 1/normalised units) at the samples `query` (indices;
+  default all), and a validity flag.
 
   The neighbourhood: the `curvature_neighbours` nearest support samples, where the support is
-  the sampling thinned so that this many of them cover the radius
-  max(curvature_radius_voxels · voxel_size, curvature_radius_edges · mean edge length).
+  the sampling thinned so that this many of them cover `curvature_radius_voxels`.
   """
   pts = samples.points
   s = len(pts)
+  query = np.arange(s) if query is None else np.asarray(query)
   k = cfg.curvature_neighbours
   if s < 8:
-    z = np.zeros(s, np.float32)
-    return z, z, np.zeros(s, bool)
-  radius = max(cfg.curvature_radius_voxels * grid.voxel_size,
-               cfg.curvature_radius_edges * mean_edge)
+    z = np.zeros(len(query), np.float32)
+    return z, z, np.zeros(len(query), bool)
+  radius = cfg.curvature_radius_voxels * grid.voxel_size
   density = 1.0 / (cfg.sample_spacing_voxels * grid.voxel_size) ** 2
   keep = min(1.0, k / (np.pi * radius ** 2 * density))
-  support = np.flatnonzero(rng.random(s) < keep)
+  support = np.flatnonzero(samples.rand[:, 0] < keep)
   if len(support) < k + 1:
     support = np.arange(s)
   k = min(k, len(support))
   tree = scipy.spatial.cKDTree(pts[support])
-  _, nb = tree.query(pts, k=k, workers=-1)
-  nb = support[nb.reshape(s, k)]
+  qp = pts[query]
+  _, nb = tree.query(qp, k=k, workers=-1)
+  nb = support[nb.reshape(len(query), k)]
   cos_max = float(np.cos(np.radians(cfg.curvature_max_normal_angle_deg)))
-  k1 = np.zeros(s, np.float32)
-  k2 = np.zeros(s, np.float32)
-  ok = np.zeros(s, bool)
-  # centre the coordinates per batch in float32 to keep the fits well conditioned
-  for start in range(0, s, batch):
-    stop = min(start + batch, s)
+  nq = len(query)
+  k1 = np.zeros(nq, np.float32)
+  k2 = np.zeros(nq, np.float32)
+  ok = np.zeros(nq, bool)
+  qn_all = samples.normals[query]
+  # coordinates relative to each query sample, in float32 (well conditioned fits)
+  for start in range(0, nq, batch):
+    stop = min(start + batch, nq)
     m = stop - start
-    size = _bucket(m)
+    size = batch  # one shape: the jitted fit compiles once per process
     sl = slice(start, stop)
     p = np.zeros((size, 3), np.float32)
     nrm = np.zeros((size, 3), np.float32)
     nrm[:, 2] = 1
     q = np.zeros((size, k, 3), np.float32)
     qn = np.zeros((size, k, 3), np.float32)
-    base = pts[sl]
-    p[:m] = 0
-    nrm[:m] = samples.normals[sl]
+    base = qp[sl]
+    nrm[:m] = qn_all[sl]
     q[:m] = pts[nb[sl]] - base[:, None, :]
     qn[:m] = samples.normals[nb[sl]]
     a, b, c = _fit_curvatures(p, nrm, q, qn, cos_max=cos_max)
@@ -202,10 +219,11 @@ def sample_curvatures(samples: SurfaceSamples, *, grid: Grid, mean_edge: float,
   return k1, k2, ok
 
 
-def principal_curvatures(samples: SurfaceSamples, *, grid: Grid, mean_edge: float,
-                         cfg: FeatureConfig, rng: np.random.Generator
+def principal_curvatures(samples: SurfaceSamples, *, grid: Grid, cfg: FeatureConfig
                          ) -> tuple[np.ndarray, np.ndarray]:
-  """The k1 and k2 channels: per surface voxel, the mean over its samples (0 elsewhere)."""
-  k1, k2, ok = sample_curvatures(samples, grid=grid, mean_edge=mean_edge, cfg=cfg, rng=rng)
-  return (voxel_mean(k1, samples.voxel, grid=grid, valid=ok),
-          voxel_mean(k2, samples.voxel, grid=grid, valid=ok))
+  """The k1 and k2 channels: per surface voxel, the mean over `curvature_samples_per_voxel` of
+  its samples (0 elsewhere)."""
+  query = choose_samples(samples.voxel, cfg.curvature_samples_per_voxel, samples.rand[:, 1])
+  k1, k2, ok = sample_curvatures(samples, grid=grid, cfg=cfg, query=query)
+  vox = samples.voxel[query]
+  return (voxel_mean(k1, vox, grid=grid, valid=ok), voxel_mean(k2, vox, grid=grid, valid=ok))

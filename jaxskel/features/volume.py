@@ -41,7 +41,8 @@ class FeatureWarning(UserWarning):
 
 
 def _positive(name, value, *, integer=False, minimum=None, maximum=None):
-  ok = isinstance(value, (int, np.integer)) if integer else isinstance(value, (int, float, np.number))
+  kinds = (int, np.integer) if integer else (int, float, np.number)
+  ok = isinstance(value, kinds)
   if not ok or isinstance(value, bool) or not np.isfinite(value):
     raise InputError(None, f"{name} must be a {'whole' if integer else 'finite'} number, "
                      f"got {value!r}")
@@ -65,15 +66,16 @@ class FeatureConfig:
   sample_spacing_voxels: mean spacing of the dense surface sampling (area density
     1 / (spacing · voxel_size)²).  The samples define the surface voxels.
   curvature_neighbours: points in each quadratic patch fit (k nearest support samples).
-  curvature_radius_voxels / curvature_radius_edges: the fit's neighbourhood radius is
-    max(radius_voxels · voxel_size, radius_edges · mean edge length); the support samples are
-    thinned so that `curvature_neighbours` of them cover that radius (low-poly meshes get patches
-    wider than their facets, fine meshes patches of about the voxel size).
+  curvature_radius_voxels: the fit's neighbourhood radius; the support samples are thinned so
+    that `curvature_neighbours` of them cover it.  Curvature is measured at this scale: on a
+    mesh whose facets are larger, flat facets read 0 and their creases high.
   curvature_max_normal_angle_deg: neighbours whose normal turns more than this from the centre
     sample's normal are left out of its fit (the other side of a thin part, a touching part).
+  curvature_samples_per_voxel: patches fitted per surface voxel (at that many of its samples,
+    chosen at random; the voxel records their mean).
   lsd_rays / lsd_cone_angle_deg: rays per sample and the full opening angle of their cone,
     around the inward normal.  Wide cones read short on rounded parts: on a sphere the median
-    chord is 2r · (1 + cos(angle / 2)) / 2 (3.4 % short at 30°; Shapira et al.'s 120° gives 25 %).
+    chord is 2r · (1 + cos(angle / 2)) / 2 (1.7 % short at 30°; Shapira et al.'s 120°: 25 %).
   lsd_samples_per_voxel: surface samples per surface voxel whose rays are cast (the voxel
     records the mean over them).
   lsd_engine: "auto" (Embree through trimesh + embreex when importable, else the built-in
@@ -89,12 +91,12 @@ class FeatureConfig:
   band_voxels: float = 2.0
   sample_spacing_voxels: float = 0.5
   curvature_neighbours: int = 32
-  curvature_radius_voxels: float = 1.5
-  curvature_radius_edges: float = 1.5
+  curvature_radius_voxels: float = 2.0
   curvature_max_normal_angle_deg: float = 100.0
+  curvature_samples_per_voxel: int = 2
   lsd_rays: int = 16
   lsd_cone_angle_deg: float = 30.0
-  lsd_samples_per_voxel: int = 2
+  lsd_samples_per_voxel: int = 1
   lsd_engine: str = "auto"
   density_bandwidth_edges: float = 10.0
   density_bandwidth: float | None = None
@@ -112,10 +114,11 @@ class FeatureConfig:
     _positive("sample_spacing_voxels", self.sample_spacing_voxels, maximum=2.0)
     _positive("curvature_neighbours", self.curvature_neighbours, integer=True, minimum=8,
               maximum=256)
-    _positive("curvature_radius_voxels", self.curvature_radius_voxels)
-    _positive("curvature_radius_edges", self.curvature_radius_edges, minimum=0.0)
+    _positive("curvature_radius_voxels", self.curvature_radius_voxels, maximum=16.0)
     _positive("curvature_max_normal_angle_deg", self.curvature_max_normal_angle_deg,
               maximum=180.0)
+    _positive("curvature_samples_per_voxel", self.curvature_samples_per_voxel, integer=True,
+              minimum=1, maximum=64)
     _positive("lsd_rays", self.lsd_rays, integer=True, minimum=1, maximum=256)
     _positive("lsd_cone_angle_deg", self.lsd_cone_angle_deg, minimum=0.0, maximum=179.0)
     _positive("lsd_samples_per_voxel", self.lsd_samples_per_voxel, integer=True, minimum=1,
