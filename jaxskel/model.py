@@ -24,6 +24,7 @@ and batch statistics are pytrees, the dropout key is an argument, and the functi
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Sequence
 
 import flax.linen as nn
@@ -49,7 +50,8 @@ class ModelConfig:
     the full bottleneck map, position dependent) or "tile" (a learned 4-vector tiled over space).
   use_control: False removes the granularity input (the paper's "no control" ablation).
   in_channels: input channels (5: sdf, k1, k2, lsd, density; fewer for channel ablations).
-  conv_impl: convolution formulation, see `jaxskel.model.conv3d` ("xla" is lax's own 3D conv).
+  conv_impl: convolution formulation, see `jaxskel.model.conv3d` ("auto": "slices_out" on the CPU,
+    "xla" (lax's own 3D conv, cuDNN on a GPU) elsewhere; every choice shares one parameter tree).
   dtype: computation dtype ("float32" or "bfloat16"); parameters stay float32.
   bn_momentum / bn_epsilon: BatchNorm running-average momentum and epsilon.
   """
@@ -65,7 +67,7 @@ class ModelConfig:
   control: str = "dense"
   use_control: bool = True
   in_channels: int = 5
-  conv_impl: str = "xla"
+  conv_impl: str = "auto"
   dtype: str = "float32"
   bn_momentum: float = 0.9
   bn_epsilon: float = 1e-5
@@ -83,40 +85,123 @@ class ModelConfig:
       raise ValueError(f"conv_impl {self.conv_impl!r}: use one of {CONV_IMPLS}")
 
 
-CONV_IMPLS = ("xla", "slices", "im2col")
+CONV_IMPLS = ("auto", "xla", "slices", "slices_cat", "slices_out", "im2col")
+
+# What "auto" resolves to, per JAX backend (see BUILD_NOTES.md, "CPU speed"): on a GPU/TPU the
+# plain convolution goes to cuDNN / the TPU's conv unit, which no reformulation beats.
+AUTO_IMPL = {"cpu": "slices_out"}
+
+
+def resolve_impl(impl: str) -> str:
+  """The concrete formulation for `impl` on the default backend ("auto" → `AUTO_IMPL`)."""
+  if impl == "auto":
+    return AUTO_IMPL.get(jax.default_backend(), "xla")
+  return impl
+
+
+# ------------------------------------------------------------------------------ XLA CPU flags
+
+# The one place where jaxskel sets XLA CPU options (see BUILD_NOTES.md, "CPU speed", for what
+# each flag that was tried gained).  Only flags that measurably helped are listed.
+CPU_XLA_FLAGS: tuple[str, ...] = ()
+
+
+def configure_cpu(flags: Sequence[str] | None = None) -> bool:
+  """Adds `flags` (default `CPU_XLA_FLAGS`) to the XLA_FLAGS environment variable unless it
+  already names them.  XLA reads XLA_FLAGS once, when the first backend starts, so call this
+  before the first jax computation (the CLI and the benchmarks do).  Returns False (and changes
+  nothing) when a backend is already running.  A flag set by the user in XLA_FLAGS wins.
+  """
+  import os
+  flags = CPU_XLA_FLAGS if flags is None else tuple(flags)
+  try:
+    from jax._src import xla_bridge
+    if xla_bridge.backends_are_initialized():
+      return False
+  except (ImportError, AttributeError):
+    pass
+  current = os.environ.get("XLA_FLAGS", "")
+  names = {f.split("=")[0] for f in current.split()}
+  extra = [f for f in flags if f.split("=")[0] not in names]
+  if extra:
+    os.environ["XLA_FLAGS"] = " ".join([current, *extra]).strip()
+  return True
 
 
 # ------------------------------------------------------------------------------ convolutions
 
 
 def conv3d(x: Array, kernel: Array, *, stride: int = 1, padding: str = "SAME",
-           impl: str = "xla") -> Array:
+           impl: str = "xla", preferred_element_type=None) -> Array:
   """3D convolution, channels-last: x (B, X, Y, Z, Cin), kernel (kx, ky, kz, Cin, Cout).
 
   Formulations (all compute the same function; tests check them against "xla"):
-    "xla":    lax.conv_general_dilated on the 5-D tensors.
-    "slices": a sum over the kx kernel planes of 2D convolutions over (y, z) on x-slices.
-    "im2col": patches gathered per output voxel, then one matrix multiply.
+    "xla":        lax.conv_general_dilated on the 5-D tensors.
+    "slices":     a sum over the kx kernel planes of 2D convolutions over (y, z) on x-slices.
+    "slices_cat": the kx shifted x-slices stacked on the channel axis (kx·Cin channels), one 2D
+                  convolution over (y, z) with batch = x-slices.
+    "slices_out": one 2D convolution over (y, z) of the unshifted x-slices with the kx kernel
+                  planes stacked on the *output* axis (Cin → kx·Cout), then a shifted sum over x
+                  (fuses with what follows: BN, ReLU).  No input copy at all.
+    "im2col":     patches gathered per output voxel, then one matrix multiply.
+    "auto":       per backend (`AUTO_IMPL`; "xla" off the CPU).
+  Every formulation except "xla" also turns a kernel equal to its stride (the 2³/2 convs) into
+  a space-to-depth reshape + one matrix multiply, and a 1³ kernel into a matrix multiply.
+  preferred_element_type: accumulation dtype (float32 for bfloat16 inputs).
   """
+  impl = resolve_impl(impl)
+  pet = dict(preferred_element_type=preferred_element_type)
   if impl == "xla":
     return jax.lax.conv_general_dilated(
         x, kernel, window_strides=(stride,) * 3, padding=padding,
-        dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
+        dimension_numbers=("NDHWC", "DHWIO", "NDHWC"), **pet)
   kx, ky, kz, cin, cout = kernel.shape
+  b = x.shape[0]
+  if kx == ky == kz == 1 and stride == 1:
+    return jnp.matmul(x, kernel.reshape(cin, cout), **pet)
+  if (kx == ky == kz == stride and all(n % stride == 0 for n in x.shape[1:4])):
+    # Non-overlapping windows: SAME and VALID both pad nothing.  Space-to-depth + matmul.
+    s = stride
+    _, nx, ny, nz, _ = x.shape
+    p = x.reshape(b, nx // s, s, ny // s, s, nz // s, s, cin).transpose(0, 1, 3, 5, 2, 4, 6, 7)
+    p = p.reshape(b, nx // s, ny // s, nz // s, s * s * s * cin)
+    return jnp.matmul(p, kernel.reshape(s * s * s * cin, cout), **pet)
   if padding == "SAME":
     pads = [_same_pad(s, k, stride) for s, k in zip(x.shape[1:4], kernel.shape[:3])]
   else:
     pads = [(0, 0)] * 3
+  if impl in ("slices_cat", "slices_out") and stride == 1:
+    if impl == "slices_out":
+      conv2d = lambda v, w: _conv2d_mmgrad(v, w, tuple(pads[1:]), preferred_element_type)
+    else:
+      conv2d = lambda v, w: jax.lax.conv_general_dilated(
+          v, w, window_strides=(1, 1), padding=pads[1:],
+          dimension_numbers=("NHWC", "HWIO", "NHWC"), **pet)
+    _, nx, ny, nz, _ = x.shape
+    if impl == "slices_cat":
+      xp = jnp.pad(x, ((0, 0), pads[0], (0, 0), (0, 0), (0, 0)))
+      s = jnp.concatenate([xp[:, i: i + nx] for i in range(kx)], axis=-1)
+      w = jnp.transpose(kernel, (1, 2, 0, 3, 4)).reshape(ky, kz, kx * cin, cout)
+      y = conv2d(s.reshape(b * nx, ny, nz, kx * cin), w)
+      return y.reshape(b, nx, ny, nz, cout)
+    w = jnp.transpose(kernel, (1, 2, 3, 0, 4)).reshape(ky, kz, cin, kx * cout)
+    y = conv2d(x.reshape(b * nx, ny, nz, cin), w).reshape(b, nx, ny, nz, kx, cout)
+    # out[x] = sum_i y[x + i - pad_lo, ..., i, :]
+    y = jnp.pad(y, ((0, 0), pads[0], (0, 0), (0, 0), (0, 0), (0, 0)))
+    out = y[:, 0: nx, :, :, 0]
+    for i in range(1, kx):
+      out = out + y[:, i: i + nx, :, :, i]
+    return out
   x = jnp.pad(x, ((0, 0), *pads, (0, 0)))
   b, nx, ny, nz, _ = x.shape
   ox, oy, oz = ((nx - kx) // stride + 1, (ny - ky) // stride + 1, (nz - kz) // stride + 1)
-  if impl == "slices":
+  if impl in ("slices", "slices_cat", "slices_out"):
     out = None
     for i in range(kx):
       sl = x[:, i: i + stride * (ox - 1) + 1: stride]  # (B, ox, ny, nz, C)
       y = jax.lax.conv_general_dilated(
           sl.reshape(b * ox, ny, nz, cin), kernel[i], window_strides=(stride, stride),
-          padding="VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+          padding="VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"), **pet)
       out = y if out is None else out + y
     return out.reshape(b, ox, oy, oz, cout)
   if impl == "im2col":
@@ -128,8 +213,48 @@ def conv3d(x: Array, kernel: Array, *, stride: int = 1, padding: str = "SAME",
                         j: j + stride * (oy - 1) + 1: stride,
                         k: k + stride * (oz - 1) + 1: stride])
     patches = jnp.concatenate(cols, axis=-1)  # (B, ox, oy, oz, k³·Cin), tap-major
-    return patches @ kernel.reshape(kx * ky * kz * cin, cout)
+    return jnp.matmul(patches, kernel.reshape(kx * ky * kz * cin, cout), **pet)
   raise ValueError(f"unknown conv impl {impl!r}")
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _conv2d_mmgrad(x, w, pads, preferred_element_type=None):
+  """Stride-1 2D convolution (NHWC, HWIO) whose weight gradient is a batched matrix multiply.
+
+  The forward pass and the input gradient are XLA's own convolutions.  XLA's CPU weight gradient
+  (a convolution with batch and feature swapped: a GEMM with a tiny M·N and a K of every voxel)
+  was 2–2.5× slower than this: gather the ky·kz shifted copies of x on the channel axis and
+  contract them with the output gradient as a dot batched over the leading (x-slice) axis, then
+  sum the per-slice (ky·kz·Cin, Cout) products.
+  """
+  return _conv2d(x, w, pads, preferred_element_type)
+
+
+def _conv2d(x, w, pads, preferred_element_type):
+  return jax.lax.conv_general_dilated(x, w, window_strides=(1, 1), padding=pads,
+                                      dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                      preferred_element_type=preferred_element_type)
+
+
+def _conv2d_mmgrad_fwd(x, w, pads, preferred_element_type):
+  return _conv2d(x, w, pads, preferred_element_type), (x, w)
+
+
+def _conv2d_mmgrad_bwd(pads, preferred_element_type, res, g):
+  x, w = res
+  _, vjp_x = jax.vjp(lambda v: _conv2d(v, w, pads, preferred_element_type), x)
+  (dx,) = vjp_x(g)
+  ky, kz, cin, cout = w.shape
+  n, ny, nz, _ = x.shape
+  xp = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
+  patches = jnp.concatenate([xp[:, j: j + ny, k: k + nz] for j in range(ky) for k in range(kz)],
+                            axis=-1).reshape(n, ny * nz, ky * kz * cin)
+  dw = jnp.einsum("bvk,bvo->bko", patches, g.astype(x.dtype).reshape(n, ny * nz, cout),
+                  preferred_element_type=jnp.float32).sum(0)
+  return dx.astype(x.dtype), dw.reshape(ky, kz, cin, cout).astype(w.dtype)
+
+
+_conv2d_mmgrad.defvjp(_conv2d_mmgrad_fwd, _conv2d_mmgrad_bwd)
 
 
 def _same_pad(size: int, k: int, stride: int) -> tuple[int, int]:
@@ -154,7 +279,9 @@ class Conv(nn.Module):
     k = self.kernel
     w = self.param("kernel", nn.initializers.he_normal(), (k, k, k, cin, self.features),
                    jnp.float32)
-    y = conv3d(x.astype(self.dtype), w.astype(self.dtype), stride=self.stride, impl=self.impl)
+    pet = jnp.float32 if self.dtype != jnp.float32 else None  # bf16 products, f32 accumulation
+    y = conv3d(x.astype(self.dtype), w.astype(self.dtype), stride=self.stride, impl=self.impl,
+               preferred_element_type=pet).astype(self.dtype)
     if self.use_bias:
       y = y + self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32).astype(
           self.dtype)
@@ -177,7 +304,9 @@ class ConvTranspose(nn.Module):
     b, nx, ny, nz, cin = x.shape
     w = self.param("kernel", nn.initializers.he_normal(), (cin, 2, 2, 2, self.features),
                    jnp.float32)
-    y = x.astype(self.dtype) @ w.reshape(cin, 8 * self.features).astype(self.dtype)
+    pet = jnp.float32 if self.dtype != jnp.float32 else None
+    y = jnp.matmul(x.astype(self.dtype), w.reshape(cin, 8 * self.features).astype(self.dtype),
+                   preferred_element_type=pet).astype(self.dtype)
     y = y.reshape(b, nx, ny, nz, 2, 2, 2, self.features)
     y = y.transpose(0, 1, 4, 2, 5, 3, 6, 7).reshape(b, 2 * nx, 2 * ny, 2 * nz, self.features)
     if self.use_bias:
@@ -239,10 +368,10 @@ class Head(_Ctx):
   def __call__(self, x, train: bool):
     f = self.cfg.head_features
     x = ResBlock(self.cfg, f)(x, train)
-    x = Conv(f, 1, use_bias=False, impl="xla", dtype=self.dtype)(x)
+    x = Conv(f, 1, use_bias=False, impl=self.cfg.conv_impl, dtype=self.dtype)(x)
     x = nn.relu(self.bn(train)(x))
     x = nn.Dropout(self.cfg.dropout, deterministic=not train)(x)
-    x = Conv(1, 1, use_bias=True, impl="xla", dtype=self.dtype)(x)
+    x = Conv(1, 1, use_bias=True, impl=self.cfg.conv_impl, dtype=self.dtype)(x)
     return x[..., 0].astype(jnp.float32)
 
 
@@ -314,7 +443,14 @@ def init(rng: Array, *, cfg: ModelConfig, batch_size: int = 1) -> tuple[dict, di
   g = cfg.grid
   volume = jnp.zeros((batch_size, g, g, g, cfg.in_channels), jnp.float32)
   control = jnp.zeros((batch_size,), jnp.float32)
-  variables = jax.jit(lambda r: net.init({"params": r}, volume, control, train=False))(rng)
+  # The initialisers (truncated normals: threefry + erf_inv per parameter) take LLVM minutes to
+  # optimise on a small CPU and run once: compile them without backend optimisation (same bits).
+  fn = jax.jit(lambda r: net.init({"params": r}, volume, control, train=False))
+  try:
+    variables = fn.lower(rng).compile(
+        compiler_options={"xla_backend_optimization_level": 0})(rng)
+  except Exception:  # an XLA without the option: the ordinary compile
+    variables = fn(rng)
   return variables["params"], variables.get("batch_stats", {})
 
 

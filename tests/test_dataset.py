@@ -87,3 +87,34 @@ def test_source_records_and_mirror(tmp_path):
   np.testing.assert_array_equal(m["volume"], ex["volume"][::-1])
   np.testing.assert_allclose(m["joints"][:n, 0], RESOLUTION - 1 - ex["joints"][:n, 0])
   np.testing.assert_allclose(dataset.mirror_example(m)["joints"], ex["joints"], atol=1e-5)
+
+
+def test_existing_layouts_rignet_and_gltf(real_dev, tmp_path):
+  """RigNet's ModelsResource-RigNetv1 layout (obj/, rig_info/, split lists) and a folder of
+  skinned GLBs, both read through the same items the builder takes."""
+  import shutil
+
+  root = tmp_path / "rignet"
+  (root / "obj").mkdir(parents=True)
+  (root / "rig_info").mkdir()
+  for i, name in enumerate(["Cat", "Orc"]):
+    shutil.copy(real_dev / "converted" / f"quaternius_{name}.obj", root / "obj" / f"{i}.obj")
+    shutil.copy(real_dev / "converted" / f"quaternius_{name}_rig.txt",
+                root / "rig_info" / f"{i}.txt")
+  (root / "train_final.txt").write_text("0\n")
+  (root / "test_final.txt").write_text("1\n")
+  rn = dataset.rignet_items(root)
+  assert [it.name for it in rn] == ["rignet_0", "rignet_1"]
+  assert [it.meta.get("split") for it in rn] == ["train", "test"]
+  mesh, rig = rn[0].load()[:2]
+  assert rig.skeleton.num_joints == 4 and rig.weights.shape == (len(mesh.vertices), 4)
+  glbs = tmp_path / "glb"
+  glbs.mkdir()
+  shutil.copy(real_dev / "originals" / "Stag.glb", glbs / "Stag.glb")
+  (gl,) = dataset.gltf_items(glbs)
+  mesh, rig = gl.load()[:2]
+  assert rig.skeleton.num_joints == 34  # cleaned, as the real-dev conversion
+  cfg = dataset.BuildConfig(resolution=RESOLUTION, augment=0)
+  manifest = dataset.build(rn + [gl], tmp_path / "ds", cfg=cfg, log=lambda m: None)
+  assert manifest["splits"]["train"]["characters"] >= 1
+  assert manifest["splits"]["test"]["characters"] >= 1

@@ -29,6 +29,9 @@ def np_conv3d(x, w, stride):
   return out
 
 
+IMPLS = [i for i in model.CONV_IMPLS if i != "xla"]
+
+
 @pytest.mark.parametrize("impl", model.CONV_IMPLS)
 @pytest.mark.parametrize("k,stride", [(3, 1), (5, 1), (2, 2), (1, 1)])
 def test_conv_formulations_match_numpy(impl, k, stride, rng):
@@ -39,14 +42,45 @@ def test_conv_formulations_match_numpy(impl, k, stride, rng):
   np.testing.assert_allclose(np.asarray(got), np_conv3d(x, w, stride), rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("impl", ["slices", "im2col"])
-def test_conv_gradients_match_xla(impl, rng):
-  x = jnp.asarray(rng.normal(size=(1, 6, 6, 6, 2)), jnp.float32)
-  w = jnp.asarray(rng.normal(size=(3, 3, 3, 2, 3)), jnp.float32)
-  f = lambda impl: jax.grad(lambda x, w: jnp.sum(jnp.sin(model.conv3d(x, w, impl=impl))),
+@pytest.mark.parametrize("impl", IMPLS)
+@pytest.mark.parametrize("k,stride,n", [(3, 1, 6), (5, 1, 6), (2, 2, 6), (1, 1, 4), (3, 2, 6)])
+def test_conv_gradients_match_xla(impl, k, stride, n, rng):
+  """Every formulation's gradients (input and kernel) against lax's own 3D convolution,
+  including the custom weight gradient of "slices_out" and the space-to-depth path."""
+  x = jnp.asarray(rng.normal(size=(2, n, n, n, 2)), jnp.float32)
+  w = jnp.asarray(rng.normal(size=(k, k, k, 2, 3)), jnp.float32)
+  f = lambda impl: jax.grad(lambda x, w: jnp.sum(jnp.sin(model.conv3d(x, w, stride=stride,
+                                                                      impl=impl))),
                             argnums=(0, 1))(x, w)
   for a, b in zip(f("xla"), f(impl)):
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4,
+                               atol=1e-4 * float(np.max(np.abs(np.asarray(a)))))
+
+
+def test_bfloat16_conv_accumulates_in_float32(rng):
+  x = jnp.asarray(rng.normal(size=(1, 8, 8, 8, 8)), jnp.float32)
+  w = jnp.asarray(rng.normal(size=(3, 3, 3, 8, 8)) * 0.1, jnp.float32)
+  ref = np.asarray(model.conv3d(x, w, impl="xla"))
+  for impl in ("xla", "slices_out"):
+    got = model.conv3d(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16), impl=impl,
+                       preferred_element_type=jnp.float32)
+    assert got.dtype == jnp.float32
+    # bf16 inputs (8-bit mantissa): relative error of the sum ~ 2^-8.
+    assert float(np.max(np.abs(np.asarray(got) - ref)) / np.max(np.abs(ref))) < 2e-2
+
+
+def test_auto_impl_per_backend(monkeypatch):
+  assert model.resolve_impl("auto") == model.AUTO_IMPL.get(jax.default_backend(), "xla")
+  monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+  assert model.resolve_impl("auto") == "xla"
+  assert model.resolve_impl("slices") == "slices"
+
+
+def test_configure_cpu_sets_flags_once(monkeypatch):
+  monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
+  jax.numpy.zeros(1).block_until_ready()  # the backend is running: nothing may change
+  assert model.configure_cpu(["--xla_foo=1"]) is False
+  assert "xla_foo" not in __import__("os").environ["XLA_FLAGS"]
 
 
 def test_transposed_conv_is_block_scatter(rng):
@@ -96,15 +130,50 @@ def test_shapes_without_allocation_and_forward():
 
 
 def test_conv_impls_give_the_same_network():
-  params, state = model.init(jax.random.key(3), cfg=SMALL)
+  """Every formulation (and "auto") gives the "xla" network's outputs and parameter gradients
+  in training mode (batch statistics), from the same parameters."""
+  cfg0 = ModelConfig(grid=16, num_modules=1, encoder_features=(8, 8, 8))
+  params, state = model.init(jax.random.key(3), cfg=cfg0)
   vol = jnp.asarray(np.random.default_rng(1).normal(size=(1, 16, 16, 16, 5)), jnp.float32)
-  ref, _ = model.apply(params, state, vol, jnp.array([0.1]), train=False, rng=None, cfg=SMALL)
-  for impl in ("slices", "im2col"):
-    cfg = ModelConfig(**{**SMALL.__dict__, "conv_impl": impl})
-    got, _ = model.apply(params, state, vol, jnp.array([0.1]), train=False, rng=None, cfg=cfg)
-    for (a, b), (c, d) in zip(ref, got):
-      np.testing.assert_allclose(np.asarray(c), np.asarray(a), rtol=1e-3, atol=1e-3)
-      np.testing.assert_allclose(np.asarray(d), np.asarray(b), rtol=1e-3, atol=1e-3)
+
+  def run(impl):
+    cfg = ModelConfig(**{**cfg0.__dict__, "conv_impl": impl})
+    def loss(p):
+      outs, _ = model.apply(p, state, vol, jnp.array([0.1]), train=True,
+                            rng=jax.random.key(0), cfg=cfg)
+      return sum(jnp.mean(jax.nn.softplus(o) - 0.3 * o) for pair in outs for o in pair), outs
+    (l, outs), g = jax.jit(jax.value_and_grad(loss, has_aux=True))(params)
+    inf, _ = model.apply(params, state, vol, jnp.array([0.1]), train=False, rng=None, cfg=cfg)
+    return outs, g, inf
+
+  ref_outs, ref_g, ref_inf = run("xla")
+  for impl in IMPLS:
+    outs, g, inf = run(impl)
+    for a, b in zip(jax.tree_util.tree_leaves(ref_outs + ref_inf),
+                    jax.tree_util.tree_leaves(outs + inf)):
+      np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-3, atol=1e-3)
+    for a, b in zip(jax.tree_util.tree_leaves(ref_g), jax.tree_util.tree_leaves(g)):
+      scale = max(float(np.max(np.abs(np.asarray(a)))), 1e-6)
+      np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-3, atol=1e-3 * scale)
+    assert jax.tree_util.tree_structure(g) == jax.tree_util.tree_structure(ref_g)
+
+
+def test_torch_mirror_agrees():
+  """The benchmark's PyTorch reference (benchmarks/torch_hourglass.py) computes jaxskel's
+  network from the same weights (skipped without torch: it is only a benchmark peer)."""
+  pytest.importorskip("torch")
+  import sys
+  from pathlib import Path
+  sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+  import argparse
+
+  import hourglass
+
+  args = argparse.Namespace(modules=2, impl="auto", dtype="float32", threads=2)
+  cfg, params, state, volume, control, targets = hourglass._setup(args, 16)
+  jf, _ = hourglass._jax_fns(cfg, params, state, volume, control, targets)
+  tf, _ = hourglass._torch_fns(cfg, params, state, volume, control, targets, 2)
+  assert hourglass.agreement(jf(), tf()) < hourglass.TOL
 
 
 def test_config_variants():

@@ -105,8 +105,13 @@ def test_two_devices_match_one(tiny, tmp_path):
                    env=env, cwd=ROOT, timeout=900)
     results.append(json.loads(out.read_text()))
   assert results[0]["devices"] == 1 and results[1]["devices"] == 2
-  for x, y in zip(results[0]["params"], results[1]["params"]):
-    np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=2e-4, atol=2e-5)
+  # Adam normalises each update, so a parameter whose gradient is ~0 can move by a different
+  # fraction of lr (3e-3) when the all-reduce sums in another order; a missing all-reduce or
+  # per-device batch statistics would differ by O(lr) everywhere.
+  diffs = [np.abs(np.asarray(y) - np.asarray(x)) for x, y in
+           zip(results[0]["params"], results[1]["params"])]
+  assert max(float(d.max()) for d in diffs) < 1e-4
+  assert np.mean(np.concatenate([d.ravel() for d in diffs]) < 1e-5) > 0.99
 
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tiny, tmp_path):
