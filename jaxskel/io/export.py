@@ -161,17 +161,9 @@ def skeleton_from_dict(doc, *, path: str | os.PathLike | None = None) -> Skeleto
 
 
 def read_skeleton_json(path: str | os.PathLike) -> Skeleton:
-  try:
-    with open(path, "rb") as f:
-      data = f.read()
-  except OSError as e:
-    raise InputError(path, f"cannot read: {e.strerror or e}") from None
-  if not data.strip():
-    raise InputError(path, "empty file")
-  try:
-    text = data.decode("utf-8-sig")
-  except UnicodeDecodeError:
-    raise InputError(path, "not a text file (a skeleton JSON is UTF-8 text)") from None
+  from jaxskel.io.rig import read_text_file
+
+  text = read_text_file(path, kind="a skeleton JSON", encoding="utf-8-sig")
 
   def no_constants(name):
     raise ValueError(f"{name} is not allowed")

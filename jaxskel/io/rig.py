@@ -289,7 +289,8 @@ def parse_rig_info(text: str, *, path: str | os.PathLike | None = None,
   return Rig(skeleton, weights)
 
 
-def read_rig_info(path: str | os.PathLike, *, num_vertices: int | None = None) -> Rig:
+def read_text_file(path: str | os.PathLike, *, kind: str, encoding: str = "utf-8") -> str:
+  """A text input file's contents; unreadable, empty or binary files raise `InputError`."""
   try:
     with open(path, "rb") as f:
       data = f.read()
@@ -298,9 +299,13 @@ def read_rig_info(path: str | os.PathLike, *, num_vertices: int | None = None) -
   if not data.strip():
     raise InputError(path, "empty file")
   try:
-    text = data.decode("utf-8")
+    return data.decode(encoding)
   except UnicodeDecodeError:
-    raise InputError(path, "not a text file (rig_info is text)") from None
+    raise InputError(path, f"not a text file ({kind} is UTF-8 text)") from None
+
+
+def read_rig_info(path: str | os.PathLike, *, num_vertices: int | None = None) -> Rig:
+  text = read_text_file(path, kind="rig_info")
   return parse_rig_info(text, path=path, num_vertices=num_vertices)
 
 
