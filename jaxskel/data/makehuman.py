@@ -63,6 +63,7 @@ from jaxskel.errors import JaxskelError
 from jaxskel.io import atomic
 from jaxskel.io.meshes import Mesh, save_mesh
 from jaxskel.io.rig import Rig, Skeleton, write_rig_info
+from jaxskel.data.character import Character
 
 RIGS = ("default", "default_no_toes", "game_engine", "cmu_mb", "mixamo")
 GENERATOR_VERSION = "1"
@@ -150,17 +151,6 @@ class MakeHumanConfig:
       object.__setattr__(self, name, (lo, hi))
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class Character:
-  """One rigged character: mesh in y-up metres facing +z on y = 0, rig with dense skin weights,
-  and JSON-ready metadata (what `write_character` writes as NAME.json)."""
-
-  name: str
-  category: str
-  seed: int
-  mesh: Mesh
-  rig: Rig
-  meta: dict
 
 
 def character_name(rig: str, seed: int) -> str:

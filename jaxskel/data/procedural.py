@@ -73,6 +73,7 @@ from jaxskel.errors import InputError
 from jaxskel.io import atomic
 from jaxskel.io.meshes import Mesh, format_obj
 from jaxskel.io.rig import Rig, Skeleton, format_rig_info
+from jaxskel.data.character import Character
 
 GENERATOR_VERSION = "1.0"
 
@@ -142,22 +143,6 @@ class ProceduralConfig:
       raise InputError(None, f"category_weights needs {len(CATEGORIES)} non-negative numbers")
     if self.max_influences < 1:
       raise InputError(None, "max_influences must be at least 1")
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class Character:
-  """One generated character: mesh, rig (skeleton + N × J skin weights) and metadata."""
-
-  name: str
-  category: str
-  seed: int
-  mesh: Mesh
-  rig: Rig
-  meta: dict
-
-  @property
-  def skeleton(self) -> Skeleton:
-    return self.rig.skeleton
 
 
 # =============================================================================== small maths
