@@ -43,22 +43,6 @@ def _load_case(name: str):
   return np.asarray(v), np.asarray(f)
 
 
-def _gwn(v, f, pts):
-  """Exact generalised winding numbers (brute force; for a few hundred points)."""
-  import numpy as np
-
-  out = []
-  for s in range(0, len(pts), 64):
-    p = pts[s:s + 64]
-    a, b, c = (v[f[:, i]][None] - p[:, None] for i in range(3))
-    la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
-    det = np.einsum("pfi,pfi->pf", a, np.cross(b, c))
-    den = (la * lb * lc + np.einsum("pfi,pfi->pf", a, b) * lc
-           + np.einsum("pfi,pfi->pf", b, c) * la + np.einsum("pfi,pfi->pf", c, a) * lb)
-    out.append((2 * np.arctan2(det, den)).sum(1) / (4 * np.pi))
-  return np.concatenate(out) if out else np.zeros(0)
-
-
 def run_case(name: str, resolution: int, engine: str, trimesh_points: int, seed: int) -> dict:
   """One case, in this process: cold and warm extraction, then the trimesh comparison."""
   import numpy as np
@@ -102,7 +86,10 @@ def run_case(name: str, resolution: int, engine: str, trimesh_points: int, seed:
     away = np.abs(ref) > 0.5 * h
     disagree = np.flatnonzero(away & (np.sign(ours) != np.sign(ref)))
     judge = disagree[:300]
-    w = _gwn(vn, fc, pts[judge])
+    from jaxskel.data.procedural import winding_numbers  # exact, float64
+    from jaxskel.io.meshes import Mesh
+
+    w = winding_numbers(Mesh(vn, fc), pts[judge])
     ours_right = int(np.sum((ours[judge] < 0) == (w > 0.5)))
     ours_per_point = rows["warm"]["sdf"] / resolution ** 3
     out["trimesh_sdf"] = {

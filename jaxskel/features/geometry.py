@@ -196,10 +196,10 @@ def _box_offsets(k: int) -> np.ndarray:
   return np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
 
 
-@functools.partial(jax.jit, static_argnames=("k", "n", "band"))
-def _band_chunk(tris, lo, ids, best_d2, best_id, *, k, n, band):
-  """One chunk of the narrow band: for each triangle (C × 3 × 3, voxel units) the k³ voxel
-  centres from `lo`; returns the running (min squared distance, argmin triangle) per voxel."""
+def _box_distances(tris, lo, ids, *, k, n, band):
+  """For each triangle of a chunk (C × 3 × 3, voxel units), the k³ voxel centres from `lo`:
+  their indices (3 arrays C × k³), squared distances to the triangle, and whether each voxel is
+  in the grid and within `band` voxels of a real (non-padding) triangle."""
   off = _box_offsets(k)
   idx = tuple(lo[:, i:i + 1] + off[None, :, i] for i in range(3))  # (C, k³) each
   ok = (ids[:, None] >= 0)
@@ -208,8 +208,16 @@ def _band_chunk(tris, lo, ids, best_d2, best_id, *, k, n, band):
   p = tuple(x.astype(jnp.float32) for x in idx)
   a, b, c = (tuple(tris[:, j, i:i + 1] for i in range(3)) for j in range(3))
   q = closest_point_triangle(p, a, b, c)
-  d2 = ((p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2).reshape(-1)
-  ok = ok.reshape(-1) & (d2 <= band * band)
+  d2 = (p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2
+  return idx, d2, ok & (d2 <= band * band)
+
+
+@functools.partial(jax.jit, static_argnames=("k", "n", "band"))
+def _band_chunk(tris, lo, ids, best_d2, best_id, *, k, n, band):
+  """One chunk of the narrow band: returns the running (min squared distance, argmin triangle)
+  per voxel."""
+  idx, d2, ok = _box_distances(tris, lo, ids, k=k, n=n, band=band)
+  d2, ok = d2.reshape(-1), ok.reshape(-1)
   flat = jnp.where(ok, ((idx[0] * n + idx[1]) * n + idx[2]).reshape(-1), n ** 3)
   tid = jnp.broadcast_to(ids[:, None], idx[0].shape).reshape(-1)
   cmin = jnp.full(n ** 3, jnp.inf, jnp.float32).at[flat].min(d2, mode="drop")
@@ -440,16 +448,7 @@ def sweep_closest_points(feet: np.ndarray, *, n: int, rounds: int = 1) -> np.nda
 @functools.partial(jax.jit, static_argnames=("k", "n", "band"))
 def _pair_chunk(tris, lo, ids, *, k, n, band):
   """(flat voxel index or n³, triangle id) of the pairs of a chunk within `band` voxels."""
-  off = _box_offsets(k)
-  idx = tuple(lo[:, i:i + 1] + off[None, :, i] for i in range(3))
-  ok = (ids[:, None] >= 0)
-  for x in idx:
-    ok = ok & (x >= 0) & (x < n)
-  p = tuple(x.astype(jnp.float32) for x in idx)
-  a, b, c = (tuple(tris[:, j, i:i + 1] for i in range(3)) for j in range(3))
-  q = closest_point_triangle(p, a, b, c)
-  d2 = (p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2
-  ok = ok & (d2 <= band * band)
+  idx, _, ok = _box_distances(tris, lo, ids, k=k, n=n, band=band)
   flat = jnp.where(ok, (idx[0] * n + idx[1]) * n + idx[2], n ** 3)
   return flat.reshape(-1), jnp.broadcast_to(ids[:, None], flat.shape).reshape(-1)
 
