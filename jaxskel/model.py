@@ -376,31 +376,46 @@ class Head(_Ctx):
 
 
 class Hourglass(_Ctx):
-  """One hourglass module: (B, G, G, G, C) features → (joint logits, bone logits)."""
+  """One hourglass module: (B, G, G, G, C) features → (joint logits, bone logits).
+
+  The encoder (three stride-2 levels, G → G/8) does not depend on the granularity; the
+  bottleneck, where the control map joins, and the decoder do.  ``encode_only`` returns the
+  encoder's three levels; ``encoded`` supplies them (the encoder is then not run), so a new
+  granularity reruns only the rest.  Submodules carry explicit names (those flax would give
+  them in this order), so either path finds the same parameters."""
 
   @nn.compact
-  def __call__(self, x, control, train: bool):
+  def __call__(self, x, control, train: bool, encoded=None, encode_only: bool = False):
     cfg = self.cfg
     f1, f2, f3 = cfg.encoder_features
     e0 = x
-    e1 = ResBlock(cfg, f1)(ConvBNReLU(cfg, x.shape[-1], 2, 2)(e0, train), train)  # G/2
-    e2 = ResBlock(cfg, f2)(ConvBNReLU(cfg, f1, 2, 2)(e1, train), train)  # G/4
-    e3 = ResBlock(cfg, f3)(ConvBNReLU(cfg, f2, 2, 2)(e2, train), train)  # G/8
+    if encoded is None:
+      levels = []
+      for k, f in enumerate((f1, f2, f3)):
+        h = levels[-1] if levels else e0
+        h = ConvBNReLU(cfg, h.shape[-1], 2, 2, name=f"ConvBNReLU_{k}")(h, train)
+        levels.append(ResBlock(cfg, f, name=f"ResBlock_{k}")(h, train))
+      e1, e2, e3 = levels
+    else:
+      e1, e2, e3 = encoded
+    if encode_only:
+      return e1, e2, e3
     b = e3
     if cfg.use_control:
       b = jnp.concatenate([b, self.control_map(control, e3.shape[1:4]).astype(b.dtype)], -1)
-    b = ResBlock(cfg, b.shape[-1])(b, train)
-    d = ResBlock(cfg, f3)(b, train)
-    d = self.up(f2, d, train) + ResBlock(cfg, f2)(e2, train)
-    d = ResBlock(cfg, f2)(d, train)
-    d = self.up(f1, d, train) + ResBlock(cfg, f1)(e1, train)
-    d = ResBlock(cfg, f1)(d, train)
-    d = self.up(cfg.stem_features, d, train) + ResBlock(cfg, cfg.stem_features)(e0, train)
+    b = ResBlock(cfg, b.shape[-1], name="ResBlock_3")(b, train)
+    d = ResBlock(cfg, f3, name="ResBlock_4")(b, train)
+    d = self.up(f2, d, train, 0) + ResBlock(cfg, f2, name="ResBlock_5")(e2, train)
+    d = ResBlock(cfg, f2, name="ResBlock_6")(d, train)
+    d = self.up(f1, d, train, 1) + ResBlock(cfg, f1, name="ResBlock_7")(e1, train)
+    d = ResBlock(cfg, f1, name="ResBlock_8")(d, train)
+    d = (self.up(cfg.stem_features, d, train, 2)
+         + ResBlock(cfg, cfg.stem_features, name="ResBlock_9")(e0, train))
     return Head(cfg, name="joint_head")(d, train), Head(cfg, name="bone_head")(d, train)
 
-  def up(self, features, x, train):
-    x = ConvTranspose(features, use_bias=False, dtype=self.dtype)(x)
-    return nn.relu(self.bn(train)(x))
+  def up(self, features, x, train, k: int):
+    x = ConvTranspose(features, use_bias=False, dtype=self.dtype, name=f"ConvTranspose_{k}")(x)
+    return nn.relu(self.bn(train, name=f"BatchNorm_{k}")(x))
 
   def control_map(self, control, spatial):
     c = jnp.asarray(control, jnp.float32).reshape(-1, 1)
@@ -413,18 +428,29 @@ class Hourglass(_Ctx):
 
 
 class SkeletonNet(_Ctx):
-  """The stack.  Returns a list over modules of (joint_logits, bone_logits), each (B, G, G, G)."""
+  """The stack.  Returns a list over modules of (joint_logits, bone_logits), each (B, G, G, G).
+
+  ``encode_only``: return the granularity-independent part instead, ``{"stem", "encoder"}``
+  (the stem features and the first module's encoder levels); ``encoded``: start from it."""
 
   @nn.compact
-  def __call__(self, volume, control, train: bool = False):
+  def __call__(self, volume, control, train: bool = False, encoded=None,
+               encode_only: bool = False):
     cfg = self.cfg
-    x = ConvBNReLU(cfg, cfg.stem_features, 5, 1, name="stem_conv")(volume, train)
-    s1 = ResBlock(cfg, cfg.stem_features, name="stem_res")(x, train)
+    if encoded is None:
+      x = ConvBNReLU(cfg, cfg.stem_features, 5, 1, name="stem_conv")(volume, train)
+      s1 = ResBlock(cfg, cfg.stem_features, name="stem_res")(x, train)
+    else:
+      s1 = encoded["stem"]
     outputs = []
     inp = s1
     first = None
     for m in range(cfg.num_modules):
-      joint, bone = Hourglass(cfg, name=f"module_{m}")(inp, control, train)
+      hourglass = Hourglass(cfg, name=f"module_{m}")
+      if m == 0 and encode_only:
+        return {"stem": s1, "encoder": hourglass(inp, None, train, encode_only=True)}
+      joint, bone = hourglass(inp, control, train,
+                              encoded=encoded["encoder"] if m == 0 and encoded else None)
       outputs.append((joint, bone))
       probs = jnp.stack([jax.nn.sigmoid(joint), jax.nn.sigmoid(bone)], -1).astype(s1.dtype)
       if first is None:
@@ -454,18 +480,28 @@ def init(rng: Array, *, cfg: ModelConfig, batch_size: int = 1) -> tuple[dict, di
   return variables["params"], variables.get("batch_stats", {})
 
 
-def apply(params, state, volume: Array, control: Array, *, train: bool, rng: Array | None,
-          cfg: ModelConfig):
+def apply(params, state, volume: Array | None, control: Array, *, train: bool,
+          rng: Array | None, cfg: ModelConfig, encoded=None):
   """Runs the network.  Returns (outputs, new_state); outputs is a list over modules of
   (joint_logits, bone_logits), each (B, G, G, G) float32.  In inference (train=False) the state
-  is returned unchanged and `rng` may be None."""
+  is returned unchanged and `rng` may be None.  `encoded` (from `encode`, inference only)
+  replaces `volume`: only the granularity-dependent part runs."""
   net = SkeletonNet(cfg)
   variables = {"params": params, "batch_stats": state}
+  if encoded is not None and train:
+    raise ValueError("apply(encoded=...) is for inference (train=False)")
   if train:
     outputs, updates = net.apply(variables, volume, control, train=True,
                                  rngs={"dropout": rng}, mutable=["batch_stats"])
     return outputs, updates["batch_stats"]
-  return net.apply(variables, volume, control, train=False), state
+  return net.apply(variables, volume, control, train=False, encoded=encoded), state
+
+
+def encode(params, state, volume: Array, *, cfg: ModelConfig) -> dict:
+  """The granularity-independent part of the inference forward pass (the stem and the first
+  module's encoder): a pytree for `apply(..., encoded=)`.  Identical results to `apply` alone."""
+  return SkeletonNet(cfg).apply({"params": params, "batch_stats": state}, volume, None,
+                                train=False, encode_only=True)
 
 
 def shapes(*, cfg: ModelConfig, batch_size: int = 1):

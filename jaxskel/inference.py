@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import warnings
 from typing import Any
@@ -53,12 +54,27 @@ class LoadedModel:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Prediction:
+  """skeleton: in the input mesh's coordinates.  joint_prob / bone_prob: the final maps (after
+  symmetry averaging).  volume: the input features.  plane: the detected symmetry plane
+  (normalised coordinates) or None.  encoded: the network's granularity-independent
+  activations (pass the prediction as ``predict(..., reuse=)`` to try another granularity).
+  symmetry_checked: whether the plane search ran (``use_symmetry``)."""
+
   skeleton: Skeleton
   joint_prob: np.ndarray
   bone_prob: np.ndarray
   volume: Any  # FeatureVolume
   plane: symmetry.Plane | None
   control: float
+  encoded: Any = None
+  symmetry_checked: bool = False
+
+
+def default_model_path() -> str | None:
+  """The model shipped inside the package (``jaxskel/assets/default_model``), or None when
+  this installation has none."""
+  path = os.path.join(os.path.dirname(__file__), "assets", "default_model")
+  return path if os.path.exists(os.path.join(path, "model.json")) else None
 
 
 def load_model(path: str | os.PathLike, *, step: int | None = None) -> LoadedModel:
@@ -121,19 +137,38 @@ def load_exported(path: str) -> LoadedModel:
   return LoadedModel(tree["params"], tree["batch_stats"], mcfg, tuple(meta["channels"]), path)
 
 
-def _forward_fn(cfg: model_lib.ModelConfig):
-  def f(params, stats, volume, control):
-    outs, _ = model_lib.apply(params, stats, volume, control, train=False, rng=None, cfg=cfg)
+@functools.lru_cache(maxsize=8)
+def _encode_fn(cfg: model_lib.ModelConfig):
+  return jax.jit(lambda params, stats, volume: model_lib.encode(params, stats, volume, cfg=cfg))
+
+
+@functools.lru_cache(maxsize=8)
+def _decode_fn(cfg: model_lib.ModelConfig):
+  def f(params, stats, encoded, control):
+    outs, _ = model_lib.apply(params, stats, None, control, train=False, rng=None, cfg=cfg,
+                              encoded=encoded)
     joint, bone = outs[-1]
     return jax.nn.sigmoid(joint[0]), jax.nn.sigmoid(bone[0])
 
   return jax.jit(f)
 
 
-def probability_maps(model: LoadedModel, volume, control: float) -> tuple[np.ndarray, np.ndarray]:
+def encode(model: LoadedModel, volume) -> Any:
+  """The network's granularity-independent activations for `volume` (stem features and the
+  first module's encoder), computed once per mesh; `probability_maps(..., encoded=)` reuses
+  them for any granularity."""
   x = np.moveaxis(volume.channels[list(model.channels)], 0, -1)[None].astype(np.float32)
-  jp, bp = _forward_fn(model.cfg)(model.params, model.batch_stats, jnp.asarray(x),
-                                  jnp.asarray([control], jnp.float32))
+  return _encode_fn(model.cfg)(model.params, model.batch_stats, jnp.asarray(x))
+
+
+def probability_maps(model: LoadedModel, volume, control: float, *, encoded: Any = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+  """(joint, bone) probability maps, G³ each, of the last module for granularity `control`
+  (no symmetry averaging).  `encoded` (from `encode`) skips the granularity-independent part."""
+  if encoded is None:
+    encoded = encode(model, volume)
+  jp, bp = _decode_fn(model.cfg)(model.params, model.batch_stats, encoded,
+                                 jnp.asarray([control], jnp.float32))
   return np.asarray(jp), np.asarray(bp)
 
 
@@ -179,10 +214,22 @@ def skeleton_from_maps(joint_prob: np.ndarray, bone_prob: np.ndarray, volume, *,
 
 
 def predict(mesh: Mesh, *, model: LoadedModel, control: float | None = None,
-            cfg: PredictConfig = PredictConfig(), volume=None) -> Prediction:
-  """Predicts the skeleton of `mesh` (any coordinates; the result is in the same ones)."""
+            cfg: PredictConfig = PredictConfig(), volume=None,
+            reuse: Prediction | None = None) -> Prediction:
+  """Predicts the skeleton of `mesh` (any coordinates; the result is in the same ones).
+
+  `volume`: precomputed features (`jaxskel.features.extract` at the model's grid).  `reuse`: a
+  previous prediction of the same mesh with the same model: its features, symmetry plane and
+  encoder activations are reused, so a new `control` reruns only the bottleneck, the decoders,
+  soft-NMS and the MST."""
   from jaxskel import features
 
+  encoded = None
+  plane, checked = None, False
+  if reuse is not None:
+    volume, encoded = reuse.volume, reuse.encoded
+    if reuse.symmetry_checked and cfg.use_symmetry:
+      plane, checked = reuse.plane, True
   if volume is None:
     volume = features.extract(mesh.vertices, mesh.faces,
                               cfg=features.FeatureConfig(resolution=model.grid))
@@ -191,15 +238,16 @@ def predict(mesh: Mesh, *, model: LoadedModel, control: float | None = None,
   c = cfg.control if control is None else float(control)
   if not 0.0 <= c <= 1.0:
     raise JaxskelError(f"granularity {c} outside [0, 1]")
-  jp, bp = probability_maps(model, volume, c)
-  plane = None
-  if cfg.use_symmetry:
+  if encoded is None:
+    encoded = encode(model, volume)
+  jp, bp = probability_maps(model, volume, c, encoded=encoded)
+  if cfg.use_symmetry and not checked:
     normalised = volume.transform.apply(mesh.vertices)
-    plane = symmetry.detect(normalised, mesh.faces, cfg=cfg.symmetry_cfg)
-    if plane is not None:
-      pv = symmetry.Plane(plane.normal, (plane.offset - plane.normal @ volume.origin)
-                          / volume.voxel_size, plane.score)
-      jp, bp = symmetry.symmetrize_volume(jp, pv), symmetry.symmetrize_volume(bp, pv)
+    plane, checked = symmetry.detect(normalised, mesh.faces, cfg=cfg.symmetry_cfg), True
+  if plane is not None:
+    pv = symmetry.Plane(plane.normal, (plane.offset - plane.normal @ volume.origin)
+                        / volume.voxel_size, plane.score)
+    jp, bp = symmetry.symmetrize_volume(jp, pv), symmetry.symmetrize_volume(bp, pv)
   sk = skeleton_from_maps(jp, bp, volume, centroid_input=mesh.vertices.mean(0), plane=plane,
                           cfg=cfg)
-  return Prediction(sk, jp, bp, volume, plane, c)
+  return Prediction(sk, jp, bp, volume, plane, c, encoded, checked)
