@@ -142,28 +142,13 @@ def cmd_convert(args) -> int:
 def write_skeleton_output(path: str, vertices: np.ndarray, faces: np.ndarray, skeleton,
                           *, weights: str = "heat") -> None:
   """Writes a skeleton bound to a mesh, in the format named by `path`'s extension."""
-  from jaxskel.io import export, rig
+  from jaxskel.io import export
+  from jaxskel.io.meshes import Mesh
 
-  ext = os.path.splitext(path)[1].lower()
-  if ext not in OUTPUT_FORMATS:
-    raise InputError(path, f"unsupported output format {ext or '(none)'!r}; supported: "
-                     f"{', '.join(OUTPUT_FORMATS)}")
-  if ext == ".json":
-    export.write_skeleton_json(path, skeleton)
-  elif ext == ".bvh":
-    export.write_bvh(path, skeleton)
-  else:
-    from jaxskel import binding
-
-    w = (binding.nearest_bone_weights(vertices, skeleton) if weights == "nearest"
-         else binding.bind_skin(vertices, faces, skeleton))
-    if ext == ".txt":
-      rig.write_rig_info(path, rig.Rig(skeleton, w))
-    else:
-      export.write_glb(path, vertices, faces, skeleton, w)
+  export.save_skeleton(skeleton, path, mesh=Mesh(vertices, faces), weights=weights)
 
 
-OUTPUT_FORMATS = (".glb", ".json", ".txt", ".bvh")
+from jaxskel.io.export import OUTPUT_FORMATS  # noqa: E402  (re-exported for the CLI)
 
 
 def cmd_bind(args) -> int:
@@ -215,14 +200,14 @@ def cmd_show(args) -> int:
 
 
 def default_model_path() -> str | None:
-  """The model shipped inside the package, when this version has one."""
-  path = os.path.join(os.path.dirname(__file__), "assets", "default_model")
-  return path if os.path.exists(os.path.join(path, "model.json")) else None
+  from jaxskel.inference import default_model_path as f
+
+  return f()
 
 
 def cmd_predict(args) -> int:
   from jaxskel import features, plotting
-  from jaxskel import predict as predict_lib
+  from jaxskel import inference as predict_lib
   from jaxskel.io import meshes
 
   model_path = args.checkpoint or default_model_path()
@@ -390,7 +375,7 @@ def cmd_evaluate(args) -> int:
     raise InputError(data, "no NAME.obj with NAME_rig.txt beside it")
   model = None
   if args.checkpoint:
-    from jaxskel import predict as predict_lib
+    from jaxskel import inference as predict_lib
 
     model = predict_lib.load_model(args.checkpoint)
   rows = []
@@ -402,7 +387,7 @@ def cmd_evaluate(args) -> int:
     mesh = meshes.load_mesh(obj, cfg=_load_cfg(args))
     ref = rig.read_rig_info(rig_path).skeleton
     if model is not None:
-      from jaxskel import predict as predict_lib
+      from jaxskel import inference as predict_lib
 
       pred = _warn_features(lambda: predict_lib.predict(mesh, model=model,
                                                         control=args.control)).skeleton

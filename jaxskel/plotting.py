@@ -162,3 +162,65 @@ def summary(volume: FeatureVolume) -> str:
     vals = data[surf] if name in _SURFACE_ONLY else data.reshape(-1)
     lines.append(f"{name}: {_range(vals)} [{CHANNEL_UNITS[name]}]{where}")
   return "\n".join(lines)
+
+
+def plot_probability_sections(volume: FeatureVolume, joint_prob: np.ndarray,
+                              bone_prob: np.ndarray, *, axis: str = "z",
+                              index: int | None = None, joints: np.ndarray | None = None,
+                              parents: np.ndarray | None = None, slab: float = 1.5,
+                              out_path: str | os.PathLike | None = None, dpi: int = 100):
+  """The joint and bone probability maps' cross-section `index` perpendicular to `axis`, with
+  the shape's outline (SDF = 0) and, when given, the joints (voxel coordinates) within `slab`
+  voxels of the slice drawn on it (bones projected, faint).  Writes `out_path` atomically when
+  given; returns the matplotlib Figure (it displays in a notebook)."""
+  from matplotlib.backends.backend_agg import FigureCanvasAgg
+  from matplotlib.figure import Figure
+
+  a = _check_axis(axis)
+  n = volume.resolution
+  if index is None:
+    index = default_slice(volume, axis)
+  if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < n:
+    raise InputError(None, f"slice index must be a whole number in 0..{n - 1}, got {index!r}")
+  index = int(index)
+  for name, m in (("joint", joint_prob), ("bone", bone_prob)):
+    if np.shape(m) != (n, n, n):
+      raise InputError(None, f"{name} map of shape {np.shape(m)}, expected {(n, n, n)}")
+  hor, ver = _plane_axes(a)
+  fig = Figure(figsize=(9.0, 4.6), dpi=dpi, layout="constrained")
+  FigureCanvasAgg(fig)
+  axes = fig.subplots(1, 2)
+  sdf = _slice(volume.channel("sdf"), a, index)
+  for ax, name, m in zip(axes, ("joint", "bone"), (joint_prob, bone_prob)):
+    data = _slice(np.asarray(m, np.float64), a, index)
+    im = ax.imshow(data, origin="lower", cmap="inferno", vmin=0.0,
+                   vmax=max(float(np.asarray(m).max()), 1e-6), interpolation="nearest")
+    if sdf.min() < 0 < sdf.max():
+      ax.contour(sdf, levels=[0.0], colors="w", linewidths=0.7)
+    if joints is not None and len(joints):
+      j = np.asarray(joints, np.float64)
+      if parents is not None:
+        for c, p in enumerate(np.asarray(parents)):
+          if p >= 0:
+            ax.plot([j[p, hor], j[c, hor]], [j[p, ver], j[c, ver]], color="c", lw=0.6,
+                    alpha=0.5)
+      near = np.abs(j[:, a] - index) <= slab
+      ax.scatter(j[~near, hor], j[~near, ver], s=6, c="c", alpha=0.35, linewidths=0)
+      ax.scatter(j[near, hor], j[near, ver], s=28, c="lime", edgecolors="k", linewidths=0.5)
+    fig.colorbar(im, ax=ax, shrink=0.85).set_label(f"P({name})", fontsize=8)
+    ax.set_title(f"{name} probability", fontsize=10)
+    ax.set_xlabel(f"{_AXES[hor]} (voxels)", fontsize=8)
+    ax.set_ylabel(f"{_AXES[ver]} (voxels)", fontsize=8)
+    ax.set_xlim(-0.5, n - 0.5)
+    ax.set_ylim(-0.5, n - 0.5)
+  fig.suptitle(f"slice {index} of 0..{n - 1} along {_AXES[a]}"
+               + ("" if joints is None else f"; joints within {slab:g} voxels in green"),
+               fontsize=10)
+  if out_path is not None:
+    from jaxskel.io.atomic import atomic_path
+
+    path = os.fspath(out_path)
+    fmt = os.path.splitext(path)[1].lstrip(".").lower() or "png"
+    with atomic_path(path) as tmp:
+      fig.savefig(tmp, format=fmt)
+  return fig

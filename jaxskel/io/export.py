@@ -590,3 +590,39 @@ def write_glb(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
   except InputError as e:
     raise InputError(path, e.problem) from None
   atomic.write_bytes(path, data)
+
+
+OUTPUT_FORMATS = (".glb", ".json", ".txt", ".bvh")
+
+
+def save_skeleton(skeleton: Skeleton, path: str | os.PathLike, *, mesh=None,
+                  weights: str | np.ndarray = "heat") -> None:
+  """Writes `skeleton` in the format named by the extension: ``.json`` (joints and tree),
+  ``.bvh`` (rest pose), ``.txt`` (RigNet rig_info with skin weights) or ``.glb`` (the mesh,
+  rigged and skinned).  The last two need `mesh`; `weights` is "heat" (bone heat, default),
+  "nearest" (nearest bone) or a (V, J) array.  Written atomically."""
+  path = os.fspath(path)
+  ext = os.path.splitext(path)[1].lower()
+  if ext not in OUTPUT_FORMATS:
+    raise InputError(path, f"unsupported output format {ext or '(none)'!r}; supported: "
+                     f"{', '.join(OUTPUT_FORMATS)}")
+  if ext == ".json":
+    return write_skeleton_json(path, skeleton)
+  if ext == ".bvh":
+    return write_bvh(path, skeleton)
+  if mesh is None:
+    raise InputError(path, f"{ext} output needs the mesh (skin weights)")
+  from jaxskel import binding
+  from jaxskel.io import rig
+
+  if isinstance(weights, str):
+    if weights not in ("heat", "nearest"):
+      raise ValueError(f"weights {weights!r}: 'heat', 'nearest' or an array")
+    w = (binding.nearest_bone_weights(mesh.vertices, skeleton) if weights == "nearest"
+         else binding.bind_skin(mesh.vertices, mesh.faces, skeleton))
+  else:
+    w = np.asarray(weights)
+  if ext == ".txt":
+    rig.write_rig_info(path, rig.Rig(skeleton, w))
+  else:
+    write_glb(path, mesh.vertices, mesh.faces, skeleton, w)
