@@ -125,6 +125,10 @@ def results_table(workdir: str, points: list[dict]) -> str:
         "steps": max((r["step"] for r in m), default=0),
         "best_val_loss": None if best is None else round(best["loss"], 6),
         "best_val_step": None if best is None else best["step"],
+        "val_cd_joint": None if best is None or "cd_joint" not in best
+        else round(best["cd_joint"], 3),
+        "val_cd_joint2bone": None if best is None or "cd_joint2bone" not in best
+        else round(best["cd_joint2bone"], 3),
         "final_train_loss": round(train_rows[-1]["loss"], 6) if train_rows else None,
         "done": os.path.exists(os.path.join(d, "done.json")),
     })
@@ -139,3 +143,26 @@ def results_table(workdir: str, points: list[dict]) -> str:
   text = "\n".join(md) + "\n"
   atomic.write_text(os.path.join(workdir, "results.md"), text)
   return text
+
+
+def read_results(workdir: str | os.PathLike) -> list[dict]:
+  """The rows of a finished (or partial) sweep's ``results.csv``, numbers parsed."""
+  path = os.path.join(os.fspath(workdir), "results.csv")
+  if not os.path.exists(path):
+    raise JaxskelError(f"{workdir}: no results.csv (run `jaxskel sweep` first)")
+
+  def parse(v):
+    if v in ("", None):
+      return None
+    if v in ("True", "False"):
+      return v == "True"
+    try:
+      return int(v)
+    except ValueError:
+      try:
+        return float(v)
+      except ValueError:
+        return v
+
+  with open(path, newline="") as f:
+    return [{k: parse(v) for k, v in row.items()} for row in csv.DictReader(f)]

@@ -25,9 +25,22 @@ Array = jax.Array
 
 @dataclasses.dataclass(frozen=True)
 class TargetConfig:
-  """sigma: Gaussian standard deviation in voxels (the paper: unit variance, σ = 1)."""
+  """sigma: Gaussian standard deviation in voxels (the paper: unit variance, σ = 1).
+  where: "host" computes the maps in the data pipeline with `heatmaps_numpy` (each joint and
+  bone touches only the voxels within ``cutoff`` σ of it: ~100× less work than the dense maps
+  for a typical skeleton padded to 192 joints); "device" computes them densely inside the
+  jitted step with `heatmaps`.  cutoff: window radius in σ (values beyond are below
+  exp(-cutoff²/2): 3.4e-4 at 4σ)."""
 
   sigma: float = 1.0
+  where: str = "host"
+  cutoff: float = 4.0
+
+  def __post_init__(self):
+    if self.where not in ("host", "device"):
+      raise ValueError(f"targets.where {self.where!r}: 'host' or 'device'")
+    if not self.sigma > 0 or not self.cutoff > 0:
+      raise ValueError("targets.sigma and targets.cutoff must be > 0")
 
 
 def _grid_points(grid: int) -> Array:
@@ -108,3 +121,51 @@ def heatmaps(skel: dict, *, grid: int, cfg: TargetConfig = TargetConfig()) -> tu
   return (joint_heatmap(skel["joints"], skel["joint_valid"], grid=grid, cfg=cfg),
           bone_heatmap(skel["bone_heads"], skel["bone_tails"], skel["bone_valid"], grid=grid,
                        cfg=cfg))
+
+
+def heatmaps_numpy(joints: np.ndarray, parents: np.ndarray, *, grid: int,
+                   cfg: TargetConfig = TargetConfig()) -> tuple[np.ndarray, np.ndarray]:
+  """The same maps as `heatmaps` on the host, touching only voxels within ``cfg.cutoff`` σ of
+  each joint / bone (exact there; 0 beyond, where the dense value is < exp(-cutoff²/2)).
+  joints (J, 3) voxel coordinates (valid ones only), parents (J,) with -1 at the root."""
+  joints = np.asarray(joints, np.float64).reshape(-1, 3)
+  parents = np.asarray(parents).reshape(-1)
+  inv = 1.0 / (2.0 * cfg.sigma ** 2)
+  r = cfg.cutoff * cfg.sigma
+  jmap = np.zeros((grid,) * 3, np.float32)
+  bmap = np.zeros((grid,) * 3, np.float32)
+
+  def box(lo, hi):
+    lo = np.clip(np.ceil(lo - r).astype(int), 0, grid)
+    hi = np.clip(np.floor(hi + r).astype(int) + 1, 0, grid)
+    return lo, hi
+
+  def axes(lo, hi):
+    return [np.arange(lo[k], hi[k], dtype=np.float64) for k in range(3)]
+
+  for p in joints:
+    lo, hi = box(p, p)
+    if np.any(hi <= lo):
+      continue
+    x, y, z = axes(lo, hi)
+    d2 = ((x - p[0]) ** 2)[:, None, None] + ((y - p[1]) ** 2)[None, :, None] + \
+        ((z - p[2]) ** 2)[None, None, :]
+    v = np.where(d2 <= r * r, np.exp(-d2 * inv), 0.0).astype(np.float32)
+    sl = tuple(slice(lo[k], hi[k]) for k in range(3))
+    np.maximum(jmap[sl], v, out=jmap[sl])
+  for c, par in enumerate(parents):
+    if par < 0:
+      continue
+    a, b = joints[par], joints[c]
+    lo, hi = box(np.minimum(a, b), np.maximum(a, b))
+    if np.any(hi <= lo):
+      continue
+    x, y, z = axes(lo, hi)
+    pts = np.stack(np.meshgrid(x, y, z, indexing="ij"), -1)
+    ab = b - a
+    t = np.clip(((pts - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
+    d2 = np.sum((pts - (a + t[..., None] * ab)) ** 2, -1)
+    v = np.where(d2 <= r * r, np.exp(-d2 * inv), 0.0).astype(np.float32)
+    sl = tuple(slice(lo[k], hi[k]) for k in range(3))
+    np.maximum(bmap[sl], v, out=bmap[sl])
+  return jmap, bmap

@@ -43,9 +43,12 @@ from jaxskel.progress import Progress
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
-  """dir: a dataset built by `jaxskel data build` (its resolution must equal model.grid).
+  """dir: a dataset built by `jaxskel data build` (its resolution must equal model.grid), or
+  several joined by commas, read as one (``data/proc-48,data/mh-48``).
   channels: the input channels used, indices into (sdf, k1, k2, lsd, density); the model's
-  ``in_channels`` follows it (the channel ablations).
+  ``in_channels`` follows it (the channel ablations).  build_procedural: when ``dir`` holds no
+  dataset, first build one of this many procedural characters at model.grid with one augmented
+  variant each (the ``runlocal`` variants; 0: refuse to start, naming the build command).
   batch_size: global batch.  max_joints: padding of the skeleton arrays.  mirror_prob:
   probability of the x-mirror random_map.  num_threads / prefetch: grain read threads and
   prefetch buffer.  train_split / val_split: split names.  val_limit: at most this many
@@ -61,6 +64,7 @@ class DataConfig:
   val_split: str = "val"  # "none": no validation
   val_limit: int | None = None
   channels: tuple[int, ...] = (0, 1, 2, 3, 4)
+  build_procedural: int = 0
 
   def __post_init__(self):
     if not self.channels or any(not 0 <= c < 5 for c in self.channels):
@@ -103,6 +107,11 @@ class TrainConfig:
   log_every: int = 10
   keep: int = 3
   seed: int = 0
+  val_skeletons: int = 8
+
+  def __post_init__(self):
+    if self.val_skeletons < 0:
+      raise ValueError(f"val_skeletons {self.val_skeletons} < 0")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,8 +191,16 @@ def batch_targets(batch: dict, *, grid: int, cfg: targets.TargetConfig):
   return jax.vmap(one)(batch["joints"], batch["joint_valid"], batch["parents"])
 
 
+def targets_of(batch: dict, *, cfg: ExperimentConfig):
+  """The batch's joint and bone target maps: from the pipeline (``targets.where="host"``)
+  or computed densely here."""
+  if "joint_target" in batch:
+    return batch["joint_target"], batch["bone_target"]
+  return batch_targets(batch, grid=cfg.model.grid, cfg=cfg.targets)
+
+
 def loss_fn(params, batch_stats, batch, rng, *, cfg: ExperimentConfig, train: bool):
-  jt, bt = batch_targets(batch, grid=cfg.model.grid, cfg=cfg.targets)
+  jt, bt = targets_of(batch, cfg=cfg)
   outputs, new_stats = model.apply(params, batch_stats, batch["volume"], batch["granularity"],
                                    train=train, rng=rng, cfg=cfg.model)
   loss, parts = losses.batch_loss(outputs, jt, bt, batch["mask"], cfg=cfg.loss)
@@ -209,12 +226,64 @@ def make_train_step(cfg: ExperimentConfig) -> Callable:
 
 
 def make_eval_step(cfg: ExperimentConfig) -> Callable:
+  """`eval_step(state, batch) -> (metrics, (joint_prob, bone_prob))`: the losses and the last
+  module's probability maps (B, G, G, G) in inference mode."""
   def eval_step(state: TrainState, batch: dict):
-    loss, (_, parts) = loss_fn(state.params, state.batch_stats, batch, None, cfg=cfg,
-                               train=False)
-    return {"loss": loss, **parts}
+    jt, bt = targets_of(batch, cfg=cfg)
+    outputs, _ = model.apply(state.params, state.batch_stats, batch["volume"],
+                             batch["granularity"], train=False, rng=None, cfg=cfg.model)
+    loss, parts = losses.batch_loss(outputs, jt, bt, batch["mask"], cfg=cfg.loss)
+    joint, bone = outputs[-1]
+    return {"loss": loss, **parts}, (jax.nn.sigmoid(joint), jax.nn.sigmoid(bone))
 
   return jax.jit(eval_step)
+
+
+def skeleton_metrics(joint_prob: np.ndarray, bone_prob: np.ndarray, example: dict, *,
+                     nms_cfg=None, mst_cfg=None) -> dict[str, float]:
+  """One validation example's predicted skeleton (soft-NMS on the masked joint map, then the
+  MST, all in voxel coordinates, no symmetry step) against its reference: CD-joint and
+  CD-joint2bone in % of the longest side of the shape's voxel bounding box, and the joint
+  counts."""
+  from jaxskel import metrics, nms, skeleton
+  from jaxskel.io.rig import Skeleton
+
+  nms_cfg = nms_cfg or nms.NMSConfig()
+  mask = np.asarray(example["mask"], bool)
+  valid = np.asarray(example["joint_valid"], bool)
+  ref = Skeleton(np.asarray(example["joints"])[valid], np.asarray(example["parents"])[valid], ())
+  pos, _, ok = nms.soft_nms_jit(jnp.asarray(joint_prob * mask), cfg=nms_cfg)
+  joints = np.asarray(pos)[np.asarray(ok)].astype(np.float64)
+  idx = np.argwhere(mask)
+  centroid = idx.mean(0) if len(idx) else np.full(3, (mask.shape[0] - 1) / 2)
+  if len(joints) == 0:
+    joints, parents = centroid[None], np.array([-1])
+  else:
+    parents, _ = skeleton.build_tree(joints, np.asarray(bone_prob), mask, centroid=centroid,
+                                     cfg=mst_cfg or skeleton.MSTConfig())
+  pred = Skeleton(joints, parents, ())
+  extent = float((idx.max(0) - idx.min(0) + 1).max()) if len(idx) else float(mask.shape[0])
+  return {"cd_joint": 100 * metrics.cd_joint(pred, ref) / extent,
+          "cd_joint2bone": 100 * metrics.cd_joint2bone(pred, ref) / extent,
+          "pred_joints": float(len(joints)), "ref_joints": float(valid.sum())}
+
+
+def evaluate_val(state: TrainState, val: list[dict], eval_step: Callable, mesh, *,
+                 skeletons: int) -> dict[str, float]:
+  """Mean losses over the validation batches, and the mean skeleton metrics of the first
+  `skeletons` records."""
+  losses_, sk = [], []
+  for b in val:
+    m, maps = eval_step(state, shard_batch(b, mesh))
+    losses_.append(jax.device_get(m))
+    if len(sk) < skeletons:
+      jp, bp = (np.asarray(jax.device_get(x)) for x in maps)
+      for i in range(min(len(jp), skeletons - len(sk))):
+        sk.append(skeleton_metrics(jp[i], bp[i], {k: v[i] for k, v in b.items()}))
+  out = {k: float(np.mean([v[k] for v in losses_])) for k in losses_[0]}
+  if sk:
+    out.update({k: float(np.mean([r[k] for r in sk])) for k in sk[0]})
+  return out
 
 
 # ------------------------------------------------------------------------------------ sharding
@@ -252,29 +321,70 @@ class MirrorAugment:
     return mirror_example(example) if rng.uniform() < self.p else example
 
 
+def data_dirs(cfg: ExperimentConfig) -> list[str]:
+  """``data.dir`` names one dataset or several joined by commas (read as one)."""
+  dirs = [d.strip() for d in cfg.data.dir.split(",") if d.strip()]
+  if not dirs:
+    raise JaxskelError("no dataset: set --cfg.data.dir=DIR (or DIR1,DIR2,...)")
+  return dirs
+
+
+def split_source(cfg: ExperimentConfig, split: str):
+  """One split of every dataset in ``data.dir``, concatenated, checked against the model."""
+  from jaxskel.data.dataset import ConcatSource, SkeletonSource
+
+  sources = []
+  for d in data_dirs(cfg):
+    if cfg.data.build_procedural and not os.path.exists(os.path.join(d, "manifest.json")):
+      from jaxskel.data import dataset
+
+      print(f"jaxskel: no dataset at {d}; building {cfg.data.build_procedural} procedural "
+            f"characters at {cfg.model.grid}³ first", file=sys.stderr)
+      dataset.build(dataset.procedural_items(cfg.data.build_procedural, cfg.train.seed), d,
+                    cfg=dataset.BuildConfig(resolution=cfg.model.grid, seed=cfg.train.seed,
+                                            augment=1, max_joints=cfg.data.max_joints),
+                    workers=min(2, os.cpu_count() or 1))
+    if not os.path.exists(os.path.join(d, "manifest.json")):
+      raise JaxskelError(
+          f"no dataset at {d!r}; build one first, e.g. `jaxskel data build --source "
+          f"procedural -n 16 --resolution {cfg.model.grid} --augment 1 --out {d}`, or "
+          "point --cfg.data.dir at yours")
+    source = SkeletonSource(d, split, max_joints=cfg.data.max_joints)
+    if source.resolution != cfg.model.grid:
+      raise JaxskelError(f"{d}: dataset resolution {source.resolution} differs from "
+                         f"model.grid {cfg.model.grid} (set --cfg.model.grid={source.resolution})")
+    sources.append(source)
+  return sources[0] if len(sources) == 1 else ConcatSource(sources)
+
+
 def train_dataset(cfg: ExperimentConfig):
   """The training pipeline as a grain MapDataset of global batches (index = step), so the
   batch of any step is known without replaying the ones before it."""
   import grain
 
-  from jaxskel.data.dataset import SkeletonSource
-
-  if not os.path.exists(os.path.join(cfg.data.dir, "manifest.json")):
-    raise JaxskelError(
-        f"no dataset at {cfg.data.dir!r}; build one first, e.g. `jaxskel data build --source "
-        f"procedural -n 16 --resolution {cfg.model.grid} --augment 1 --out {cfg.data.dir}`, or "
-        "point --cfg.data.dir at yours")
-  source = SkeletonSource(cfg.data.dir, cfg.data.train_split, max_joints=cfg.data.max_joints)
-  if source.resolution != cfg.model.grid:
-    raise JaxskelError(f"{cfg.data.dir}: dataset resolution {source.resolution} differs from "
-                       f"model.grid {cfg.model.grid} (set --cfg.model.grid={source.resolution})")
+  source = split_source(cfg, cfg.data.train_split)
   if len(source) < cfg.data.batch_size:
     raise JaxskelError(f"{cfg.data.dir}: {len(source)} training records, fewer than one batch "
                        f"of {cfg.data.batch_size}")
   ds = (grain.MapDataset.source(source).seed(cfg.train.seed).shuffle().repeat()
-        .random_map(_RandomMap(cfg.data.mirror_prob)).batch(cfg.data.batch_size,
-                                                           drop_remainder=True))
-  return ds, source
+        .random_map(_RandomMap(cfg.data.mirror_prob)))
+  if cfg.targets.where == "host":
+    ds = ds.map(_AddTargets(cfg.model.grid, cfg.targets))
+  return ds.batch(cfg.data.batch_size, drop_remainder=True), source
+
+
+class _AddTargets:
+  """grain map: the joint and bone target maps of one example (`targets.heatmaps_numpy`)."""
+
+  def __init__(self, grid: int, cfg: targets.TargetConfig):
+    self.grid, self.cfg = grid, cfg
+
+  def __call__(self, ex: dict) -> dict:
+    valid = np.asarray(ex["joint_valid"], bool)
+    jt, bt = targets.heatmaps_numpy(np.asarray(ex["joints"])[valid],
+                                    np.asarray(ex["parents"])[valid], grid=self.grid,
+                                    cfg=self.cfg)
+    return {**ex, "joint_target": jt, "bone_target": bt}
 
 
 class _RandomMap:
@@ -309,19 +419,19 @@ def train_iterator(cfg: ExperimentConfig, start_step: int):
 
 
 def val_batches(cfg: ExperimentConfig) -> list[dict]:
-  from jaxskel.data.dataset import SkeletonSource
-
   if cfg.data.val_split in ("", "none"):
     return []
-  source = SkeletonSource(cfg.data.dir, cfg.data.val_split, max_joints=cfg.data.max_joints)
+  source = split_source(cfg, cfg.data.val_split)
   n = len(source) if cfg.data.val_limit is None else min(len(source), cfg.data.val_limit)
   b = cfg.data.batch_size
+  add = _AddTargets(cfg.model.grid, cfg.targets) if cfg.targets.where == "host" else None
+  get = (lambda i: add(source[i])) if add else (lambda i: source[i])
   out = []
   for s in range(0, n - n % b if n >= b else 0, b):
-    items = [source[i] for i in range(s, s + b)]
+    items = [get(i) for i in range(s, s + b)]
     out.append({k: np.stack([it[k] for it in items]) for k in items[0]})
   if not out and n:  # fewer records than a batch: repeat them to fill one (loss is a mean)
-    items = [source[i % n] for i in range(b)]
+    items = [get(i % n) for i in range(b)]
     out.append({k: np.stack([it[k] for it in items]) for k in items[0]})
   return [select_channels(b, cfg.data.channels) for b in out]
 
@@ -443,8 +553,7 @@ def fit(cfg: ExperimentConfig, workdir: str, *, log: Callable[[str], None] | Non
           bar.update(step - bar.done, extra=f"loss {float(m['loss']):.4f} {eps:.2f} ex/s")
       val_loss = None
       if eval_now:
-        vals = [jax.device_get(eval_step(state, shard_batch(b, mesh))) for b in val]
-        vm = {k: float(np.mean([v[k] for v in vals])) for k in vals[0]}
+        vm = evaluate_val(state, val, eval_step, mesh, skeletons=cfg.train.val_skeletons)
         writer.write(step, "val", vm)
         val_loss = vm["loss"]
         best = val_loss if best is None else min(best, val_loss)

@@ -87,3 +87,33 @@ def test_loss_is_stable_and_masked():
   g = jax.grad(lambda x: losses.masked_bce(x, jnp.full((2,), 0.25), jnp.array([True, True])))(
       jnp.array([0.0, 2.0]))
   np.testing.assert_allclose(g, (1 / (1 + np.exp(-np.array([0.0, 2.0]))) - 0.25) / 2, rtol=1e-6)
+
+
+@pytest.mark.parametrize("sigma", [1.0, 1.7])
+def test_windowed_host_heatmaps_match_the_dense_maps(rng, sigma):
+  """`heatmaps_numpy` (windows of cutoff·σ) equals the dense jitted maps up to the Gaussian's
+  value at the cutoff, and exactly where the dense value is above it; joints at the border and
+  a zero-length bone included."""
+  g = 20
+  n = 12
+  joints = rng.uniform(-1, g, size=(n, 3)).astype(np.float32)
+  joints[3] = joints[2]  # a zero-length bone
+  parents = np.array([-1] + [int(rng.integers(0, i)) for i in range(1, n)])
+  parents[3] = 2
+  cfg = targets.TargetConfig(sigma=sigma)
+  jt, bt = targets.heatmaps_numpy(joints, parents, grid=g, cfg=cfg)
+  padded = targets.pad_skeleton(joints, parents, 16)
+  djt, dbt = (np.asarray(m) for m in targets.heatmaps(padded, grid=g, cfg=cfg))
+  floor = np.exp(-cfg.cutoff ** 2 / 2)
+  for host, dense in ((jt, djt), (bt, dbt)):
+    assert np.abs(host - dense).max() <= floor + 1e-6
+    above = dense > floor * 1.01
+    np.testing.assert_allclose(host[above], dense[above], rtol=1e-5, atol=1e-7)
+    assert host.dtype == np.float32 and host.shape == (g, g, g)
+
+
+def test_target_config_is_checked():
+  with pytest.raises(ValueError, match="host"):
+    targets.TargetConfig(where="gpu")
+  with pytest.raises(ValueError, match="> 0"):
+    targets.TargetConfig(sigma=0.0)

@@ -32,7 +32,8 @@ def tiny(tmp_path_factory):
 def overrides(data_dir, **extra):
   base = {"data.dir": data_dir, "model.grid": RESOLUTION, "model.encoder_features": (4, 6, 8),
           "model.stem_features": 4, "data.batch_size": 2, "data.num_threads": 1,
-          "train.log_every": 1, "optim.warmup_steps": 0, "optim.schedule": "constant"}
+          "train.log_every": 1, "optim.warmup_steps": 0, "optim.schedule": "constant",
+          "data.build_procedural": 0}
   base.update(extra)
   return [f"--cfg.{k}={v!r}" for k, v in base.items()]
 
@@ -53,6 +54,9 @@ def test_training_lowers_validation_loss(tiny, tmp_path):
   assert [r["step"] for r in val] == [10, 20, 30]
   assert val[-1]["loss"] < val[0]["loss"]
   assert all({"step", "split", "loss"} <= set(r) for r in rows)
+  # skeleton metrics of the validation records, from soft-NMS + MST on the predicted maps
+  assert all({"cd_joint", "cd_joint2bone", "pred_joints", "ref_joints"} <= set(r) for r in val)
+  assert all(0 <= r["cd_joint2bone"] and np.isfinite(r["cd_joint"]) for r in val)
   assert summary["best_val_loss"] == min(r["loss"] for r in val)
   assert list((tmp_path / "tensorboard").iterdir())
 
@@ -153,3 +157,71 @@ def test_ablation_sweeps_run_in_runlocal_form(tiny, tmp_path, sweep):
   # Rerunning finds every point done and only rewrites the table.
   again = sweep_lib.run_sweep(spec, str(tmp_path), extra_overrides=extra, log=lambda m: None)
   assert again == table
+
+
+def test_several_datasets_read_as_one(tiny, tmp_path):
+  """data.dir=A,B: the train split is A's records then B's; resolutions must agree."""
+  from jaxskel.data.dataset import ConcatSource, SkeletonSource
+
+  other = build_tiny(tmp_path / "other", n=3, augment=0)
+  cfg = config.load_config(f"{CPU}:runlocal", overrides(f"{tiny},{other}"))
+  ds, source = train.train_dataset(cfg)
+  a, b = SkeletonSource(tiny, "train"), SkeletonSource(other, "train")
+  assert isinstance(source, ConcatSource) and len(source) == len(a) + len(b)
+  np.testing.assert_array_equal(source[len(a)]["volume"], b[0]["volume"])
+  np.testing.assert_array_equal(source[len(a) - 1]["joints"], a[len(a) - 1]["joints"])
+  with pytest.raises(IndexError):
+    source[len(source)]
+  assert ds[0]["volume"].shape[0] == cfg.data.batch_size
+  bad = config.load_config(f"{CPU}:runlocal", overrides(f"{tiny},{tmp_path / 'missing'}"))
+  with pytest.raises(JaxskelError, match="no dataset at"):
+    train.train_dataset(bad)
+
+
+def test_skeleton_metrics_of_exact_and_shifted_maps():
+  """Maps drawn from the reference skeleton give it back (CD ≈ 0); maps shifted by 2 voxels
+  along the chain give CD-joint = the shift, as a fraction of the shape's extent."""
+  from jaxskel import nms, targets
+
+  g = 32
+  joints = np.array([[8.0, 16, 16], [16, 16, 16], [24, 16, 16]], np.float32)
+  parents = np.array([-1, 0, 1])
+  mask = np.zeros((g, g, g), bool)
+  mask[4:28, 12:20, 12:20] = True  # extent 24 voxels
+  pad = np.zeros((8, 3), np.float32)
+  pad[:3] = joints
+  valid = np.arange(8) < 3
+  par = np.full(8, -1)
+  par[:3] = parents
+  example = {"mask": mask, "joints": pad, "joint_valid": valid, "parents": par}
+
+  def maps(j):
+    sk = {"joints": j, "joint_valid": np.ones(3, bool), "bone_heads": j[[0, 0, 1]],
+          "bone_tails": j, "bone_valid": parents >= 0}
+    jt, bt = targets.heatmaps(sk, grid=g, cfg=targets.TargetConfig())
+    return np.asarray(jt), np.asarray(bt)
+
+  # Unit-variance target peaks leave ~0.015 next to each emitted joint after the σ = 4.5 decay,
+  # just above the paper's 0.013: stop at 0.05 here.
+  strict = nms.NMSConfig(threshold=0.05)
+  m = train.skeleton_metrics(*maps(joints), example, nms_cfg=strict)
+  assert m["pred_joints"] == 3 and m["ref_joints"] == 3
+  assert m["cd_joint"] < 1e-6 and m["cd_joint2bone"] < 1e-6
+  shifted = joints + np.array([2.0, 0, 0], np.float32)
+  m = train.skeleton_metrics(*maps(shifted), example, nms_cfg=strict)
+  assert m["cd_joint"] == pytest.approx(100 * 2 / 24, rel=1e-6)
+  # only the last joint leaves the reference chain, by 2 voxels: (2/3 + 0) / 2 ... both ways
+  assert m["cd_joint2bone"] == pytest.approx(100 * 0.5 * (2 / 3 + 2 / 3) / 24, rel=1e-6)
+  empty = train.skeleton_metrics(np.zeros((g, g, g), np.float32), np.zeros((g, g, g)), example)
+  assert empty["pred_joints"] == 1
+
+
+def test_runlocal_builds_its_dataset_when_missing(tmp_path):
+  """data.build_procedural: a missing dataset is built first (here 3 characters at 16³)."""
+  target = tmp_path / "auto"
+  cfg = config.load_config(f"{CPU}:runlocal", overrides(str(target), **{
+      "data.build_procedural": 3, "data.batch_size": 1}))
+  _, source = train.train_dataset(cfg)
+  manifest = json.loads((target / "manifest.json").read_text())
+  assert manifest["resolution"] == RESOLUTION and len(source) >= 1
+  assert sum(manifest["splits"][s]["records"] for s in manifest["splits"]) >= 3

@@ -28,7 +28,8 @@ def get_config(arg=None):
         cfg, name="paper-runlocal",
         model=dataclasses.replace(cfg.model, grid=32, num_modules=2,
                                   encoder_features=(8, 12, 16)),
-        data=dataclasses.replace(cfg.data, dir="data/runlocal-32", batch_size=2, val_limit=4),
+        data=dataclasses.replace(cfg.data, dir="data/runlocal-32", batch_size=2, val_limit=4,
+                                 build_procedural=16),
         train=TrainConfig(steps=20, eval_every=10, checkpoint_every=10, log_every=5))
   elif arg not in (None, ""):
     raise ValueError(f"unknown variant {arg!r}; use 'runlocal' or nothing")

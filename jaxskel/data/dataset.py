@@ -493,6 +493,34 @@ class SkeletonSource:
     return f"SkeletonSource({self.directory!r}, {self.split!r}, {len(self)} records)"
 
 
+class ConcatSource:
+  """Several sources read as one (``len`` = the sum; index i walks them in order).  Every
+  part keeps its own records; the resolutions must agree."""
+
+  def __init__(self, sources):
+    self.sources = list(sources)
+    res = {s.resolution for s in self.sources}
+    if len(res) != 1:
+      raise InputError(", ".join(s.directory for s in self.sources),
+                       f"datasets of different resolutions {sorted(res)}")
+    self.resolution = res.pop()
+    self.index = [row for s in self.sources for row in s.index]
+    self._starts = np.cumsum([0] + [len(s) for s in self.sources])
+
+  def __len__(self) -> int:
+    return int(self._starts[-1])
+
+  def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+    i = int(i)
+    if not 0 <= i < len(self):
+      raise IndexError(i)
+    k = int(np.searchsorted(self._starts, i, side="right")) - 1
+    return self.sources[k][i - int(self._starts[k])]
+
+  def __repr__(self):
+    return f"ConcatSource({self.sources!r})"
+
+
 def pad_record(rec: dict, max_joints: int) -> dict[str, np.ndarray]:
   j = rec["joints"].astype(np.float32)
   n = len(j)
