@@ -1,0 +1,61 @@
+"""`jaxskel.tune`: every grid point equals a direct prediction with that configuration."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import jax
+import numpy as np
+import pytest
+
+from jaxskel import inference as predict, metrics, model as model_lib, nms, tune
+from jaxskel.errors import JaxskelError
+from jaxskel.examples import capsule_humanoid
+
+GRID = 24
+
+
+@pytest.fixture(scope="module")
+def tiny_model():
+  cfg = model_lib.ModelConfig(grid=GRID, num_modules=1, encoder_features=(4, 6, 8),
+                              stem_features=4)
+  params, stats = model_lib.init(jax.random.key(1), cfg=cfg)
+  return predict.LoadedModel(params, stats, cfg, (0, 1, 2, 3, 4), "test")
+
+
+def test_grid_points_equal_direct_predictions(tiny_model):
+  mesh, ref = capsule_humanoid(sections=8)
+  base = predict.PredictConfig(nms=nms.NMSConfig(max_joints=10))
+  grid = tune.TuneGrid(sigmas=(3.0, 6.0), thresholds=(0.013, 0.5), controls=(0.02, 0.4))
+  rows = tune.tune([("h", mesh, ref)], model=tiny_model, grid=grid, base=base)
+  assert len(rows) == grid.size == 8
+  assert [tuple(r[k] for k in tune.KEYS) for r in rows[:2]] == [(10.0, 0.02, 3.0, 0.013),
+                                                                (10.0, 0.02, 3.0, 0.5)]
+  for r in (rows[0], rows[-1]):
+    cfg = dataclasses.replace(base, nms=dataclasses.replace(base.nms, sigma=r["sigma"],
+                                                            threshold=r["threshold"]))
+    with warnings.catch_warnings():
+      warnings.simplefilter("ignore", UserWarning)  # an empty map: a one-joint skeleton
+      pred = predict.predict(mesh, model=tiny_model, control=r["control"], cfg=cfg)
+    m = metrics.evaluate(pred.skeleton, ref, mesh)
+    assert r["joints"] == pred.skeleton.num_joints
+    for k in metrics.COLUMNS:
+      assert r[k] == pytest.approx(m[k], rel=1e-6, abs=1e-9), k
+  best = tune.best_row(rows, metric="cd_joint")
+  assert best["cd_joint"] == min(r["cd_joint"] for r in rows)
+  assert tune.best_row(rows, metric="mr_ref")["mr_ref"] == max(r["mr_ref"] for r in rows)
+
+
+def test_table_and_bad_grids(tmp_path):
+  rows = [{"bandwidth": 10.0, "control": 0.02, "sigma": 4.5, "threshold": 0.013, "joints": 3.0,
+           **{k: 1.0 for k in metrics.COLUMNS}, "characters": 1}]
+  md = tune.write_table(rows, tmp_path / "t.csv")
+  assert (tmp_path / "t.csv").read_text().startswith("bandwidth,control,sigma,threshold")
+  assert (tmp_path / "t.md").read_text() == md and "| 4.5 |" in md
+  with pytest.raises(JaxskelError, match="granularities"):
+    tune.TuneGrid(controls=(1.5,))
+  with pytest.raises(JaxskelError, match="no sigmas"):
+    tune.TuneGrid(sigmas=())
+  with pytest.raises(JaxskelError, match="unknown metric"):
+    tune.best_row(rows, metric="speed")
