@@ -11,12 +11,14 @@ import argparse
 import json
 import os
 import sys
+import time
 from typing import Callable, Sequence
 
 import numpy as np
 
 import jaxskel
 from jaxskel.errors import InputError, JaxskelError
+from jaxskel.io.export import OUTPUT_FORMATS
 
 EXIT_USAGE = 2
 
@@ -148,7 +150,6 @@ def write_skeleton_output(path: str, vertices: np.ndarray, faces: np.ndarray, sk
   export.save_skeleton(skeleton, path, mesh=Mesh(vertices, faces), weights=weights)
 
 
-from jaxskel.io.export import OUTPUT_FORMATS  # noqa: E402  (re-exported for the CLI)
 
 
 def cmd_bind(args) -> int:
@@ -227,25 +228,43 @@ def cmd_predict(args) -> int:
           f"and {args.output} was not written; pass --checkpoint WORKDIR to use a model you "
           "trained with `jaxskel train`.", file=sys.stderr)
     return 0
-  model = predict_lib.load_model(model_path)
   many = len(args.meshes) > 1
+  ext = "." + args.format.lstrip(".")
+  check = ext if many else os.path.splitext(args.output)[1].lower()
+  if check not in OUTPUT_FORMATS:  # before any work
+    raise InputError(args.output, f"unsupported output format {check or '(none)'!r}; "
+                     f"supported: {', '.join(OUTPUT_FORMATS)}")
+  t0 = time.perf_counter()
+  model = predict_lib.load_model(model_path)
+  t_model = time.perf_counter() - t0
   if many:
     if os.path.splitext(args.output)[1]:
       raise JaxskelError(f"{len(args.meshes)} meshes: -o must be a folder (got {args.output})")
     os.makedirs(args.output, exist_ok=True)
-  ext = "." + args.format.lstrip(".")
   from jaxskel.progress import Progress
 
   bar = Progress(len(args.meshes), "predicting", unit="meshes") if many else None
   for path in args.meshes:
+    t0 = time.perf_counter()
     mesh = meshes.load_mesh(path, cfg=_load_cfg(args))
+    t_load = time.perf_counter() - t0
     cfg = features.FeatureConfig(resolution=model.grid)
+    t0 = time.perf_counter()
     volume = _warn_features(lambda: features.extract(mesh.vertices, mesh.faces, cfg=cfg,
                                                      path=path))
+    t_features = time.perf_counter() - t0
     result = predict_lib.predict(mesh, model=model, control=args.control, volume=volume)
     out = (os.path.join(args.output, os.path.splitext(os.path.basename(path))[0] + ext)
            if many else args.output)
+    t0 = time.perf_counter()
     write_skeleton_output(out, mesh.vertices, mesh.faces, result.skeleton)
+    t_write = time.perf_counter() - t0
+    if args.timings:
+      stages = {"model": t_model, "load": t_load, "features": t_features, **result.timings,
+                "bind+write": t_write}
+      t_model = 0.0
+      print("timings: " + ", ".join(f"{k} {v:.2f}s" for k, v in stages.items()),
+            file=sys.stderr)
     if args.save_volumes:
       vol_out = (os.path.join(args.output, os.path.splitext(os.path.basename(path))[0] +
                               "_volumes.npz") if many else args.save_volumes)
@@ -442,6 +461,61 @@ def cmd_sweep(args) -> int:
   return 0
 
 
+def _floats(text: str) -> tuple[float, ...]:
+  try:
+    return tuple(float(v) for v in text.split(",") if v.strip())
+  except ValueError:
+    raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
+
+
+def cmd_export_model(args) -> int:
+  """A trained model's parameters and batch statistics (no optimizer state) as a model folder
+  (model.json with the config and a data card, params/), as shipped in the package."""
+  import json
+
+  from jaxskel import inference
+
+  model = inference.load_model(args.checkpoint, step=args.step)
+  card = {}
+  if args.card:
+    try:
+      card = json.loads(open(args.card).read())
+    except (OSError, json.JSONDecodeError) as e:
+      raise InputError(args.card, f"not a readable JSON data card ({e})")
+  card.setdefault("source", model.source)
+  inference.export_model(model, args.output, card=card)
+  size = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(args.output)
+             for f in fs)
+  print(f"wrote {args.output} ({size / 2**20:.2f} MiB) from {model.source}")
+  return 0
+
+
+def cmd_tune(args) -> int:
+  from jaxskel import inference, tune
+
+  path = inference.default_model_path() if args.checkpoint == "default" else args.checkpoint
+  if path is None:
+    raise JaxskelError("tune: no model ships with this installation; pass --checkpoint DIR")
+  model = inference.load_model(path)
+  given = {k: getattr(args, k) for k in ("sigmas", "thresholds", "controls", "bandwidths")
+           if getattr(args, k) is not None}
+  grid = tune.TuneGrid(**given)  # the rest: TuneGrid's defaults
+  chars = tune.characters_in(args.data, limit=args.limit, load_cfg=_load_cfg(args))
+  print(f"tuning on {len(chars)} characters, {grid.size} grid points")
+  from jaxskel.progress import Progress
+
+  bar = Progress(len(chars), "tuning", unit="characters")
+  rows = _warn_features(lambda: tune.tune(chars, model=model, grid=grid,
+                                          log=lambda m: bar.update(extra=m.split(":")[0])))
+  bar.close()
+  print(tune.write_table(rows, args.output), end="")
+  best = tune.best_row(rows, metric=args.metric)
+  print(f"best {args.metric}: {best[args.metric]:.3f} at "
+        + ", ".join(f"{k} {best[k]:g}" for k in tune.KEYS)
+        + f" ({best['joints']:.1f} joints on average); wrote {args.output}")
+  return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
   parser = _Parser(prog="jaxskel", description=(
       "Predict and handle animation skeletons for 3D character meshes. "
@@ -514,6 +588,7 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--save-volumes", default=None, metavar="X.npz", help="also keep the joint "
                  "and bone probability maps and the input channels")
   p.add_argument("--resolution", type=int, default=None, help=argparse.SUPPRESS)
+  p.add_argument("--timings", action="store_true", help="print the seconds of each stage")
   p.set_defaults(run=cmd_predict)
 
   p = sub.add_parser("data", help="make and build training data",
@@ -584,7 +659,41 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--workdir", required=True)
   p.add_argument("--parallel", type=int, default=1)
   p.set_defaults(run=cmd_sweep, allow_unknown=True)
+
+  p = sub.add_parser("export-model", help="write a trained model as a self-contained folder",
+                     description="Parameters + batch statistics of a checkpoint (the best by "
+                     "validation loss unless --step) with its config and a data card, in the "
+                     "form `--checkpoint` and the shipped default model use.")
+  p.add_argument("checkpoint", help="a training workdir or its checkpoints folder")
+  p.add_argument("-o", "--output", required=True, help="output folder")
+  p.add_argument("--card", default=None, help="JSON file with the data card")
+  p.add_argument("--step", type=int, default=None)
+  p.set_defaults(run=cmd_export_model)
+
+  p = sub.add_parser("tune", parents=[common], help="grid-search soft-NMS σ and threshold, the "
+                     "granularity and the density bandwidth on held-out characters",
+                     description="Tune the post-processing on every NAME.obj + NAME_rig.txt in "
+                     "--data (e.g. a validation split exported with `jaxskel data export`); "
+                     "writes OUT.csv and OUT.md with the mean metrics of every grid point.")
+  p.add_argument("--data", required=True, help="folder of NAME.obj + NAME_rig.txt")
+  p.add_argument("--checkpoint", default="default",
+                 help="a training workdir or exported model (default: the shipped model)")
+  p.add_argument("-o", "--output", required=True, help="output .csv (a .md is written beside)")
+  p.add_argument("--sigmas", type=_floats, default=None,
+                 help="soft-NMS σ values in voxels, comma-separated (default 2.5,3.5,4.5,6)")
+  p.add_argument("--thresholds", type=_floats, default=None,
+                 help="soft-NMS stop thresholds (default 0.005,0.013,0.03,0.06)")
+  p.add_argument("--controls", type=_floats, default=None,
+                 help="granularities in [0, 1] (default 0,0.02,0.05,0.1)")
+  p.add_argument("--bandwidths", type=_floats, default=None,
+                 help="vertex-density bandwidths in mean edge lengths; each recomputes the "
+                 "features (default 10, the paper's)")
+  p.add_argument("--metric", default="cd_joint", help="the metric that picks the best point")
+  p.add_argument("--limit", type=int, default=None, help="the first N characters only")
+  p.set_defaults(run=cmd_tune)
   return parser
+
+
 
 
 def enable_compilation_cache() -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import time
 import warnings
 from typing import Any
 
@@ -46,6 +47,13 @@ class LoadedModel:
   cfg: model_lib.ModelConfig
   channels: tuple[int, ...]
   source: str
+  card: dict = dataclasses.field(default_factory=dict)
+
+  @property
+  def default_control(self) -> float | None:
+    """The granularity the model's card recommends (set by tuning), if any."""
+    c = self.card.get("default_control")
+    return None if c is None else float(c)
 
   @property
   def grid(self) -> int:
@@ -58,7 +66,8 @@ class Prediction:
   symmetry averaging).  volume: the input features.  plane: the detected symmetry plane
   (normalised coordinates) or None.  encoded: the network's granularity-independent
   activations (pass the prediction as ``predict(..., reuse=)`` to try another granularity).
-  symmetry_checked: whether the plane search ran (``use_symmetry``)."""
+  symmetry_checked: whether the plane search ran (``use_symmetry``).  timings: seconds per
+  stage of this call (features, encoder, decoder, symmetry, skeleton)."""
 
   skeleton: Skeleton
   joint_prob: np.ndarray
@@ -68,6 +77,7 @@ class Prediction:
   control: float
   encoded: Any = None
   symmetry_checked: bool = False
+  timings: dict = dataclasses.field(default_factory=dict)
 
 
 def default_model_path() -> str | None:
@@ -134,7 +144,8 @@ def load_exported(path: str) -> LoadedModel:
   abstract = jax.eval_shape(lambda k: dict(zip(("params", "batch_stats"),
                                                model_lib.init(k, cfg=mcfg))), jax.random.key(0))
   tree = checkpoint.load_params(os.path.join(path, "params"), abstract)
-  return LoadedModel(tree["params"], tree["batch_stats"], mcfg, tuple(meta["channels"]), path)
+  return LoadedModel(tree["params"], tree["batch_stats"], mcfg, tuple(meta["channels"]), path,
+                     dict(meta.get("card") or {}))
 
 
 @functools.lru_cache(maxsize=8)
@@ -218,11 +229,20 @@ def predict(mesh: Mesh, *, model: LoadedModel, control: float | None = None,
             reuse: Prediction | None = None) -> Prediction:
   """Predicts the skeleton of `mesh` (any coordinates; the result is in the same ones).
 
-  `volume`: precomputed features (`jaxskel.features.extract` at the model's grid).  `reuse`: a
-  previous prediction of the same mesh with the same model: its features, symmetry plane and
-  encoder activations are reused, so a new `control` reruns only the bottleneck, the decoders,
-  soft-NMS and the MST."""
+  `volume`: precomputed features (`jaxskel.features.extract` at the model's grid).
+  `control`: the granularity in [0, 1] (None: the model card's ``default_control``, else
+  ``cfg.control``).  `reuse`: a previous prediction of the same mesh with the same model: its
+  features, symmetry plane and encoder activations are reused, so a new `control` reruns only
+  the bottleneck, the decoders, soft-NMS and the MST."""
   from jaxskel import features
+
+  timings = {}
+  clock = [time.perf_counter()]
+
+  def lap(name):
+    now = time.perf_counter()
+    timings[name] = now - clock[0]
+    clock[0] = now
 
   encoded = None
   plane, checked = None, False
@@ -233,14 +253,19 @@ def predict(mesh: Mesh, *, model: LoadedModel, control: float | None = None,
   if volume is None:
     volume = features.extract(mesh.vertices, mesh.faces,
                               cfg=features.FeatureConfig(resolution=model.grid))
+    lap("features")
   if volume.resolution != model.grid:
     raise JaxskelError(f"feature grid {volume.resolution} differs from the model's {model.grid}")
-  c = cfg.control if control is None else float(control)
+  if control is None:  # the model's tuned default, else the config's (the paper's 0.02)
+    control = model.default_control if model.default_control is not None else cfg.control
+  c = float(control)
   if not 0.0 <= c <= 1.0:
     raise JaxskelError(f"granularity {c} outside [0, 1]")
   if encoded is None:
-    encoded = encode(model, volume)
+    encoded = jax.block_until_ready(encode(model, volume))
+    lap("encoder")
   jp, bp = probability_maps(model, volume, c, encoded=encoded)
+  lap("decoder")
   if cfg.use_symmetry and not checked:
     normalised = volume.transform.apply(mesh.vertices)
     plane, checked = symmetry.detect(normalised, mesh.faces, cfg=cfg.symmetry_cfg), True
@@ -248,6 +273,8 @@ def predict(mesh: Mesh, *, model: LoadedModel, control: float | None = None,
     pv = symmetry.Plane(plane.normal, (plane.offset - plane.normal @ volume.origin)
                         / volume.voxel_size, plane.score)
     jp, bp = symmetry.symmetrize_volume(jp, pv), symmetry.symmetrize_volume(bp, pv)
+  lap("symmetry")
   sk = skeleton_from_maps(jp, bp, volume, centroid_input=mesh.vertices.mean(0), plane=plane,
                           cfg=cfg)
-  return Prediction(sk, jp, bp, volume, plane, c, encoded, checked)
+  lap("skeleton")
+  return Prediction(sk, jp, bp, volume, plane, c, encoded, checked, timings)

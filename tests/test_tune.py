@@ -59,3 +59,27 @@ def test_table_and_bad_grids(tmp_path):
     tune.TuneGrid(sigmas=())
   with pytest.raises(JaxskelError, match="unknown metric"):
     tune.best_row(rows, metric="speed")
+
+
+def test_cli_tune_writes_the_table(tiny_model, tmp_path, capsys):
+  import shutil
+  from pathlib import Path
+
+  from jaxskel import cli
+
+  root = Path(__file__).resolve().parents[1] / "examples"
+  data = tmp_path / "data"
+  data.mkdir()
+  shutil.copy(root / "humanoid.obj", data / "h.obj")
+  shutil.copy(root / "humanoid_rig.txt", data / "h_rig.txt")
+  model_dir = tmp_path / "model"
+  predict.export_model(tiny_model, model_dir, card={})
+  out = tmp_path / "tune.csv"
+  assert cli.main(["tune", "--data", str(data), "--checkpoint", str(model_dir), "-o", str(out),
+                   "--sigmas", "3,5", "--thresholds", "0.013", "--controls", "0.02"]) == 0
+  lines = out.read_text().splitlines()
+  assert len(lines) == 3 and lines[0].startswith("bandwidth,control,sigma,threshold,joints")
+  assert "best cd_joint" in capsys.readouterr().out
+  assert cli.main(["tune", "--data", str(data), "--checkpoint", str(model_dir), "-o", str(out),
+                   "--controls", "0.02,2"]) == 2
+  assert "granularities" in capsys.readouterr().err
