@@ -379,6 +379,96 @@ def cmd_data_gallery(args) -> int:
   return 0
 
 
+def cmd_data_export(args) -> int:
+  from jaxskel.data import dataset
+
+  files = dataset.export_split(args.dir, args.split, args.output, limit=args.limit,
+                               log=lambda m: print(f"jaxskel: {m}", file=sys.stderr))
+  print(f"{len(files) // 2} {args.split} characters (NAME.obj + NAME_rig.txt) in {args.output}")
+  return 0
+
+
+def _warn_geometric(name: str, fn):
+  """Runs fn() turning the geometric baseline's warnings into 'jaxskel: warning:' lines."""
+  import warnings
+
+  from jaxskel.baselines import GeometricWarning
+
+  with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always", GeometricWarning)
+    out = fn()
+  for w in caught:
+    if issubclass(w.category, GeometricWarning):
+      print(f"jaxskel: warning: {name}: {w.message}", file=sys.stderr)
+  return out
+
+
+def evaluation_pairs(data: str, limit: int | None = None) -> list[tuple[str, str, str]]:
+  """(name, NAME.obj, NAME_rig.txt) of every rigged OBJ in `data`, sorted by name; the first
+  `limit` of them when given."""
+  if not os.path.isdir(data):
+    raise InputError(data, "not a directory (--data takes a folder of NAME.obj + NAME_rig.txt)")
+  if limit is not None and limit < 1:
+    raise JaxskelError(f"evaluate: --limit must be at least 1, got {limit}")
+  objs = sorted(p for p in os.listdir(data) if p.endswith(".obj"))
+  pairs = [(o[:-4], os.path.join(data, o), os.path.join(data, o[:-4] + "_rig.txt"))
+           for o in objs]
+  pairs = [p for p in pairs if os.path.exists(p[2])]
+  if not pairs:
+    raise InputError(data, "no NAME.obj with NAME_rig.txt beside it")
+  return pairs[:limit] if limit else pairs
+
+
+def evaluation_predictor(args) -> tuple[Callable, str]:
+  """(predict(name, mesh) → Skeleton, default table label) for the evaluate command's
+  --checkpoint, --pred or --baseline."""
+  from jaxskel.io import export
+
+  if args.checkpoint is None and (args.mst_cost is not None or args.no_symmetry):
+    raise JaxskelError("evaluate: --mst-cost and --no-symmetry apply to --checkpoint "
+                       "predictions only")
+  if args.baseline:
+    from jaxskel import baselines
+
+    def geometric(name, mesh):
+      return _warn_geometric(name, lambda: baselines.geometric_skeleton(mesh))
+
+    return geometric, args.baseline
+  if args.checkpoint:
+    from jaxskel import inference as predict_lib
+    from jaxskel import skeleton
+
+    path = args.checkpoint
+    if path == "default":
+      path = predict_lib.default_model_path()
+      if path is None:
+        raise JaxskelError("evaluate: --checkpoint default: no trained model ships with this "
+                           "version of jaxskel; pass a training workdir or an exported model")
+    model = predict_lib.load_model(path)
+    cfg = predict_lib.PredictConfig(mst=skeleton.MSTConfig(cost=args.mst_cost or "bone"),
+                                    use_symmetry=not args.no_symmetry)
+
+    def network(name, mesh):
+      return _warn_features(lambda: predict_lib.predict(mesh, model=model, control=args.control,
+                                                        cfg=cfg)).skeleton
+
+    label = args.checkpoint + "".join(
+        [" (Euclidean MST)" if args.mst_cost == "euclidean" else "",
+         " (no symmetry)" if args.no_symmetry else ""])
+    return network, label
+  if not os.path.isdir(args.pred):
+    raise InputError(args.pred, "not a directory (--pred takes a folder of NAME.json "
+                     "predictions)")
+
+  def stored(name, mesh):
+    path = os.path.join(args.pred, name + ".json")
+    if not os.path.exists(path):
+      raise InputError(path, f"no prediction for {name}")
+    return export.read_skeleton_json(path)
+
+  return stored, args.pred
+
+
 def cmd_evaluate(args) -> int:
   import csv
   import io
@@ -386,35 +476,20 @@ def cmd_evaluate(args) -> int:
   from jaxskel import metrics
   from jaxskel.io import atomic, export, meshes, rig
 
-  data = args.data
-  objs = sorted(p for p in os.listdir(data) if p.endswith(".obj"))
-  pairs = [(os.path.join(data, o), os.path.join(data, o[:-4] + "_rig.txt")) for o in objs]
-  pairs = [(o, r) for o, r in pairs if os.path.exists(r)]
-  if not pairs:
-    raise InputError(data, "no NAME.obj with NAME_rig.txt beside it")
-  model = None
-  if args.checkpoint:
-    from jaxskel import inference as predict_lib
-
-    model = predict_lib.load_model(args.checkpoint)
+  pairs = evaluation_pairs(args.data, args.limit)
+  predict_fn, label = evaluation_predictor(args)
+  if args.save_pred:
+    os.makedirs(args.save_pred, exist_ok=True)
   rows = []
   from jaxskel.progress import Progress
 
   bar = Progress(len(pairs), "evaluating", unit="characters")
-  for obj, rig_path in pairs:
-    name = os.path.basename(obj)[:-4]
+  for name, obj, rig_path in pairs:
     mesh = meshes.load_mesh(obj, cfg=_load_cfg(args))
     ref = rig.read_rig_info(rig_path).skeleton
-    if model is not None:
-      from jaxskel import inference as predict_lib
-
-      pred = _warn_features(lambda: predict_lib.predict(mesh, model=model,
-                                                        control=args.control)).skeleton
-    else:
-      path = os.path.join(args.pred, name + ".json")
-      if not os.path.exists(path):
-        raise InputError(path, f"no prediction for {name}")
-      pred = export.read_skeleton_json(path)
+    pred = predict_fn(name, mesh)
+    if args.save_pred:
+      export.write_skeleton_json(os.path.join(args.save_pred, name + ".json"), pred)
     m = metrics.evaluate(pred, ref, mesh)
     rows.append({"name": name, **{k: round(v, 4) for k, v in m.items()}})
     bar.update(extra=name)
@@ -424,7 +499,9 @@ def cmd_evaluate(args) -> int:
   w.writeheader()
   w.writerows(rows)
   atomic.write_text(args.output, buf.getvalue())
-  print(metrics.mean_table(rows, label=args.label or (args.checkpoint or args.pred)))
+  print(metrics.mean_table(rows, label=args.label or label))
+  if args.save_pred:
+    print(f"wrote {len(rows)} predictions to {args.save_pred}")
   print(f"wrote {args.output}")
   return 0
 
@@ -632,15 +709,39 @@ def build_parser() -> argparse.ArgumentParser:
   q.add_argument("dir")
   q.add_argument("--png", default=None, help="write the joint-count histogram here")
   q.set_defaults(run=cmd_data_stats)
+  q = dsub.add_parser("export", help="write a split's characters as NAME.obj + NAME_rig.txt "
+                      "(for `jaxskel evaluate --data`)",
+                      description="Regenerate the original characters of one split of a built "
+                      "dataset (procedural, MakeHuman; folder sources are copied from their "
+                      "recorded path) as NAME.obj + NAME_rig.txt.")
+  q.add_argument("dir", metavar="DATASET_DIR")
+  q.add_argument("--split", default="test", choices=("train", "val", "test"))
+  q.add_argument("-o", "--output", required=True, help="output folder")
+  q.add_argument("--limit", type=int, default=None, metavar="N",
+                 help="only the first N characters (by name)")
+  q.set_defaults(run=cmd_data_export)
 
   p = sub.add_parser("evaluate", parents=[common], help="compare predicted and reference "
                      "skeletons (the paper's metrics)", description="Evaluate every NAME.obj + "
-                     "NAME_rig.txt in --data against predictions (a model or NAME.json files).")
+                     "NAME_rig.txt in --data against predictions (a model, NAME.json files or "
+                     "a learning-free baseline).")
   p.add_argument("--data", required=True, help="folder of NAME.obj + NAME_rig.txt")
   g = p.add_mutually_exclusive_group(required=True)
-  g.add_argument("--checkpoint", help="predict with this model")
+  g.add_argument("--checkpoint", help="predict with this model: a training workdir, its "
+                 "checkpoints folder or an exported model ('default': the shipped model)")
   g.add_argument("--pred", help="folder of NAME.json predictions")
+  g.add_argument("--baseline", choices=("geometric",), help="a learning-free baseline: "
+                 "'geometric' (mesh-contraction curve skeleton made a tree, jaxskel.baselines)")
   p.add_argument("--control", type=float, default=None)
+  p.add_argument("--mst-cost", choices=("bone", "euclidean"), default=None,
+                 help="with --checkpoint: the MST edge cost, bone (-sum log P_bone, the paper; "
+                 "default) or euclidean (the supplementary ablation)")
+  p.add_argument("--no-symmetry", action="store_true", help="with --checkpoint: no symmetry "
+                 "averaging of the probability maps")
+  p.add_argument("--limit", type=int, default=None, metavar="N",
+                 help="only the first N characters (sorted by name)")
+  p.add_argument("--save-pred", default=None, metavar="DIR", help="also write each predicted "
+                 "skeleton as DIR/NAME.json (reusable with --pred)")
   p.add_argument("--label", default=None, help="row label of the printed table")
   p.add_argument("-o", "--output", required=True, help="per-model CSV")
   p.set_defaults(run=cmd_evaluate)
