@@ -750,6 +750,9 @@ def build_parser() -> argparse.ArgumentParser:
                      "Override any config field with --cfg.KEY=VALUE.")
   p.add_argument("--config", required=True, help="config file, FILE[:ARG]")
   p.add_argument("--workdir", required=True)
+  p.add_argument("--host-devices", type=int, default=None, metavar="N",
+                 help="split the CPU into N XLA devices and train data-parallel over them "
+                 "(2 on a 2-core machine trains ~1.3x faster; the batch must divide by N)")
   p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() "
                  "first (multi-host)")
   p.set_defaults(run=cmd_train, allow_unknown=True)
@@ -815,6 +818,24 @@ def enable_compilation_cache() -> None:
   jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+def set_host_devices(n: int) -> None:
+  """Split the CPU into `n` XLA devices (data parallel over them).  On a small CPU one XLA
+  device keeps about one core busy in the training step; 2 devices on 2 cores trained the
+  default model ~1.3x faster (BUILD_NOTES.md).  Must run before jax initialises its backend."""
+  if n < 1:
+    raise JaxskelError(f"--host-devices {n}: must be at least 1")
+  flag = f"--xla_force_host_platform_device_count={n}"
+  flags = [f for f in os.environ.get("XLA_FLAGS", "").split()
+           if not f.startswith("--xla_force_host_platform_device_count")]
+  os.environ["XLA_FLAGS"] = " ".join(flags + [flag])
+  if "jax" in sys.modules:
+    import jax
+
+    if jax.device_count() != n and jax.devices()[0].platform == "cpu":
+      raise JaxskelError("--host-devices must be given before jax starts (use the CLI, or set "
+                         f"XLA_FLAGS={flag})")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
   parser = build_parser()
   try:
@@ -822,6 +843,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if unknown and not getattr(args, "allow_unknown", False):
       parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     args.unknown = unknown
+    if getattr(args, "host_devices", None):
+      set_host_devices(args.host_devices)  # before jax creates its CPU client
     if args.command not in ("info", "convert", "bind"):
       enable_compilation_cache()
     return int(args.run(args) or 0)

@@ -13,6 +13,7 @@ import pytest
 
 import jaxskel
 from jaxskel import cli
+from jaxskel.errors import JaxskelError
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
@@ -102,3 +103,22 @@ def test_convert_of_unrigged_glb(tmp_path):
   assert_one_line_error(run("convert", tmp_path / "box.glb", "--rig-out", tmp_path / "r.txt"),
                         "has no skin")
   assert not (tmp_path / "r.txt").exists()
+
+
+def test_host_devices_flag(monkeypatch):
+  """--host-devices rewrites XLA_FLAGS' device count (keeping other flags) and refuses once jax
+  already runs with another count."""
+  import jax
+
+  from jaxskel import cli as cli_mod
+
+  n = jax.device_count()  # the backend starts here, with the suite's flags
+  monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/nonexistent "
+                     "--xla_force_host_platform_device_count=7")
+  cli_mod.set_host_devices(n)
+  assert os.environ["XLA_FLAGS"].split() == ["--xla_dump_to=/nonexistent",
+                                             f"--xla_force_host_platform_device_count={n}"]
+  with pytest.raises(JaxskelError, match="before jax starts"):
+    cli_mod.set_host_devices(n + 1)
+  with pytest.raises(JaxskelError, match="at least 1"):
+    cli_mod.set_host_devices(0)
