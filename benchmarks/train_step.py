@@ -4,7 +4,9 @@
 
 Each preset runs in a fresh subprocess: `create_state`, one compiled `train_step` (donated
 state), then the median of ``--steps`` timed steps on a synthetic batch of the preset's grid
-(a random volume, a full mask and a 20-joint chain skeleton).  Peak RSS is the subprocess's
+(a random volume, a full mask and a 20-joint chain skeleton; with ``targets.where="host"``, the
+default, its target maps are made on the host first, as the data pipeline does, and that time
+is reported apart as ``host_targets_s``).  Peak RSS is the subprocess's
 maximum resident set.  Prints a table; ``--json`` writes the records.
 """
 
@@ -36,6 +38,15 @@ for i in range(b):
 batch_np = {"volume": rng.normal(size=(b, g, g, g, len(cfg.data.channels))).astype(np.float32),
             "mask": np.ones((b, g, g, g), bool), "joints": joints, "joint_valid": valid,
             "parents": parents, "granularity": np.full((b,), 0.02, np.float32)}
+targets_s = 0.0
+if cfg.targets.where == "host":  # as the grain pipeline does (jaxskel.train._AddTargets)
+  from jaxskel import targets
+  t0 = time.perf_counter()
+  maps = [targets.heatmaps_numpy(joints[i][valid[i]], parents[i][valid[i]], grid=g,
+                                 cfg=cfg.targets) for i in range(b)]
+  targets_s = time.perf_counter() - t0
+  batch_np["joint_target"] = np.stack([x[0] for x in maps])
+  batch_np["bone_target"] = np.stack([x[1] for x in maps])
 mesh = train.data_mesh()
 state = train.replicate(train.create_state(jax.random.key(0), cfg=cfg), mesh)
 step = train.make_train_step(cfg)
@@ -49,6 +60,7 @@ for _ in range(steps):
 print(json.dumps({"preset": spec, "grid": g, "modules": cfg.model.num_modules, "batch_size": b,
                   "conv_impl": cfg.model.conv_impl, "backend": jax.default_backend(),
                   "first_step_s": compile_s, "step_s": float(np.median(times)),
+                  "host_targets_s": targets_s, "devices": jax.device_count(),
                   "examples_per_s": b / float(np.median(times)),
                   "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 '''

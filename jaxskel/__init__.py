@@ -35,6 +35,7 @@ _LAZY = {
     "load_model": ("jaxskel.inference", "load_model"),
     "default_model_path": ("jaxskel.inference", "default_model_path"),
     "predict": ("jaxskel.inference", "predict"),
+    "model_config": ("jaxskel.inference", "model_config"),
     "encode": ("jaxskel.inference", "encode"),
     "probability_maps": ("jaxskel.inference", "probability_maps"),
     "skeleton_from_maps": ("jaxskel.inference", "skeleton_from_maps"),

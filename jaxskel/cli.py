@@ -545,6 +545,29 @@ def _floats(text: str) -> tuple[float, ...]:
     raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
 
 
+def cmd_render(args) -> int:
+  """A picture of a rigged GLB (or a mesh + skeleton file): see-through mesh with the skeleton,
+  and the mesh coloured by its skin weights, drawn by `jaxskel.render`."""
+  import types
+
+  from jaxskel import render
+  from jaxskel.io import export, gltf, meshes
+  from jaxskel.io.rig import Rig
+
+  if args.skeleton:
+    mesh = meshes.load_mesh(args.input, cfg=_load_cfg(args))
+    rig = Rig(export.read_skeleton(args.skeleton), None)
+  else:
+    mesh, rig, _ = gltf.import_rig(args.input, clean=False, cfg=_load_cfg(args))
+  name = args.title or os.path.basename(args.input)
+  char = types.SimpleNamespace(mesh=mesh, rig=rig, skeleton=rig.skeleton, name=name,
+                               category=name, meta={})
+  render.gallery([char], args.output, columns=1, views=tuple(args.views.split(",")),
+                 weights_view=rig.weights is not None, dpi=args.dpi)
+  print(f"wrote {args.output}")
+  return 0
+
+
 def cmd_export_model(args) -> int:
   """A trained model's parameters and batch statistics (no optimizer state) as a model folder
   (model.json with the config and a data card, params/), as shipped in the package."""
@@ -763,6 +786,18 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--workdir", required=True)
   p.add_argument("--parallel", type=int, default=1)
   p.set_defaults(run=cmd_sweep, allow_unknown=True)
+
+  p = sub.add_parser("render", parents=[common], help="draw a rigged GLB (mesh, skeleton, "
+                     "skin weights) to a PNG", description="Draws a rigged GLB (or a mesh with "
+                     "--skeleton FILE) with the project's own renderer.")
+  p.add_argument("input", help="a rigged .glb/.gltf, or a mesh with --skeleton")
+  p.add_argument("-o", "--output", required=True, help="output .png")
+  p.add_argument("--skeleton", default=None, help="skeleton file (.json, .txt, .glb) for a mesh")
+  p.add_argument("--views", default="three_quarter,auto",
+                 help="comma-separated views (front, side, three_quarter, top, auto)")
+  p.add_argument("--title", default=None)
+  p.add_argument("--dpi", type=int, default=130)
+  p.set_defaults(run=cmd_render)
 
   p = sub.add_parser("export-model", help="write a trained model as a self-contained folder",
                      description="Parameters + batch statistics of a checkpoint (the best by "

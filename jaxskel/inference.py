@@ -224,18 +224,33 @@ def skeleton_from_maps(joint_prob: np.ndarray, bone_prob: np.ndarray, volume, *,
   return Skeleton(volume.index_to_input(joints_vox), parents, names, score)
 
 
+def model_config(model: LoadedModel) -> PredictConfig:
+  """The post-processing a model was tuned with (its card's ``default_control`` and
+  ``nms`` {sigma, threshold}, as `jaxskel tune` finds them), else the paper's values."""
+  cfg = PredictConfig()
+  if model.default_control is not None:
+    cfg = dataclasses.replace(cfg, control=model.default_control)
+  tuned = model.card.get("nms") or {}
+  if tuned:
+    cfg = dataclasses.replace(cfg, nms=dataclasses.replace(
+        cfg.nms, **{k: float(v) for k, v in tuned.items() if k in ("sigma", "threshold")}))
+  return cfg
+
+
 def predict(mesh: Mesh, *, model: LoadedModel, control: float | None = None,
-            cfg: PredictConfig = PredictConfig(), volume=None,
+            cfg: PredictConfig | None = None, volume=None,
             reuse: Prediction | None = None) -> Prediction:
   """Predicts the skeleton of `mesh` (any coordinates; the result is in the same ones).
 
   `volume`: precomputed features (`jaxskel.features.extract` at the model's grid).
-  `control`: the granularity in [0, 1] (None: the model card's ``default_control``, else
-  ``cfg.control``).  `reuse`: a previous prediction of the same mesh with the same model: its
-  features, symmetry plane and encoder activations are reused, so a new `control` reruns only
-  the bottleneck, the decoders, soft-NMS and the MST."""
+  `control`: the granularity in [0, 1] (None: ``cfg.control``).  `cfg`: None takes the
+  model's tuned post-processing (`model_config`).  `reuse`: a previous prediction of the same
+  mesh with the same model: its features, symmetry plane and encoder activations are reused,
+  so a new `control` reruns only the bottleneck, the decoders, soft-NMS and the MST."""
   from jaxskel import features
 
+  if cfg is None:
+    cfg = model_config(model)
   timings = {}
   clock = [time.perf_counter()]
 
@@ -256,9 +271,7 @@ def predict(mesh: Mesh, *, model: LoadedModel, control: float | None = None,
     lap("features")
   if volume.resolution != model.grid:
     raise JaxskelError(f"feature grid {volume.resolution} differs from the model's {model.grid}")
-  if control is None:  # the model's tuned default, else the config's (the paper's 0.02)
-    control = model.default_control if model.default_control is not None else cfg.control
-  c = float(control)
+  c = float(cfg.control if control is None else control)
   if not 0.0 <= c <= 1.0:
     raise JaxskelError(f"granularity {c} outside [0, 1]")
   if encoded is None:

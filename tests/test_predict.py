@@ -128,3 +128,19 @@ def test_cli_predict_refuses_an_unknown_format(exported, tmp_path, capsys):
   err = capsys.readouterr().err.strip().splitlines()
   assert len(err) == 1 and "unsupported output format" in err[0]
   assert not (tmp_path / "h.xyz").exists()
+
+
+def test_the_model_card_sets_the_tuned_post_processing(exported, humanoid, tmp_path):
+  m, _ = exported
+  mesh, volume = humanoid
+  out = tmp_path / "tuned"
+  predict.export_model(m, out, card={"default_control": 0.3,
+                                     "nms": {"sigma": 3.0, "threshold": 0.05}})
+  tuned = predict.load_model(out)
+  cfg = predict.model_config(tuned)
+  assert cfg.control == 0.3 and cfg.nms.sigma == 3.0 and cfg.nms.threshold == 0.05
+  assert cfg.nms.max_joints == predict.PredictConfig().nms.max_joints
+  assert predict.model_config(m) == predict.PredictConfig()  # no card: the paper's values
+  pred = jsk.predict(mesh, model=tuned, volume=volume)
+  assert pred.control == 0.3
+  assert jsk.predict(mesh, model=tuned, control=0.1, reuse=pred).control == 0.1
