@@ -1,10 +1,12 @@
 """The README's main command end to end: `jaxskel predict MESH -o OUT.glb` on a ~20k-face mesh,
 from process start to the written GLB, with the seconds of each stage.
 
-    python benchmarks/end_to_end.py [--faces 20000] [--runs 3] [--model DIR] [--json OUT]
+    python benchmarks/end_to_end.py [--mesh examples/makehuman_body.obj] [--runs 3] [--json OUT]
+    python benchmarks/end_to_end.py --faces 20000        # a generated capsule humanoid instead
 
-The mesh is the project's capsule humanoid with enough sections for the requested face count
-(written to a temporary OBJ).  Each run is a fresh `python -m jaxskel predict` process, timed
+The mesh is the README's example (`examples/makehuman_body.obj`, a MakeHuman body of 26,756
+faces) unless --faces asks for the project's capsule humanoid with enough sections for that
+face count (written to a temporary OBJ).  Each run is a fresh `python -m jaxskel predict` process, timed
 from before `subprocess.run` to its exit (Python start-up and imports included); the CLI's
 `--timings` line gives the stages (model load, mesh load, features, encoder, decoder,
 symmetry, skeleton = soft-NMS + MST, bind+write = bone-heat skinning + GLB).  The first run uses
@@ -63,15 +65,25 @@ def run_once(mesh: Path, out: Path, cache: Path, model: str | None) -> dict:
 
 def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  p.add_argument("--faces", type=int, default=20000)
+  p.add_argument("--mesh", type=Path, default=ROOT / "examples" / "makehuman_body.obj")
+  p.add_argument("--faces", type=int, default=None, help="use a generated capsule humanoid "
+                 "of at least this many faces instead of --mesh")
   p.add_argument("--runs", type=int, default=3, help="runs in all (the first with a cold cache)")
   p.add_argument("--model", default=None, help="a model folder (default: the shipped one)")
   p.add_argument("--json", type=Path, default=None)
   args = p.parse_args(argv)
   with tempfile.TemporaryDirectory() as tmp:
     tmp = Path(tmp)
-    mesh = tmp / "humanoid20k.obj"
-    n = make_mesh(args.faces, mesh)
+    if args.faces:
+      mesh = tmp / "humanoid.obj"
+      n = make_mesh(args.faces, mesh)
+      label = f"capsule humanoid, {n} faces"
+    else:
+      from jaxskel.io.meshes import load_mesh
+
+      mesh = args.mesh
+      n = len(load_mesh(mesh).faces)
+      label = f"{mesh.name}, {n} faces"
     runs = []
     for i in range(args.runs):
       out = tmp / f"out{i}.glb"
@@ -81,7 +93,7 @@ def main(argv=None):
             + ", ".join(f"{k} {v:.2f}" for k, v in r["stages"].items()), flush=True)
   warm = runs[1:] or runs
   stages = sorted({k for r in warm for k in r["stages"]}, key=list(warm[0]["stages"]).index)
-  print(f"\nmesh: capsule humanoid, {n} faces; {len(runs)} runs, medians of the warm ones\n")
+  print(f"\nmesh: {label}; {len(runs)} runs, medians of the warm ones\n")
   print(f"{'stage':<12} {'seconds':>8}")
   for k in stages:
     print(f"{k:<12} {statistics.median(r['stages'].get(k, 0.0) for r in warm):8.2f}")
@@ -89,7 +101,7 @@ def main(argv=None):
   print(f"{'wall':<12} {wall:8.2f}   (process start to GLB written; cold cache: "
         f"{runs[0]['wall_s']:.2f} s)")
   if args.json:
-    args.json.write_text(json.dumps({"faces": n, "runs": runs, "warm_wall_s": wall,
+    args.json.write_text(json.dumps({"mesh": label, "faces": n, "runs": runs, "warm_wall_s": wall,
                                      "cold_wall_s": runs[0]["wall_s"]}, indent=1))
 
 

@@ -1,0 +1,71 @@
+"""The model that ships inside the package, and the README's main command with it.
+
+The main command is read from README.md (the line under "Set up and run the main job"), run
+in-process exactly as written (minus the install), and its GLB is checked by the Khronos
+validator and against the example's reference rig."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shlex
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import jaxskel as jsk
+from jaxskel import cli
+from tests.gltf_validator import assert_valid, gltf_validator  # noqa: F401
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_the_package_ships_a_model_within_budget():
+  path = jsk.default_model_path()
+  assert path is not None, "jaxskel/assets/default_model/model.json is missing"
+  size = sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
+  assert size <= 10 * 2**20, f"shipped model is {size / 2**20:.1f} MiB > 10 MiB"
+  meta = json.loads((Path(path) / "model.json").read_text())
+  card = meta["card"]
+  for key in ("trained_on", "training", "machine", "metrics", "default_control", "license"):
+    assert key in card, f"data card lacks {key!r}"
+  model = jsk.load_model(path)
+  assert model.grid == meta["model"]["grid"]
+  # parameters and batch statistics only: no optimizer state
+  assert not (Path(path) / "opt_state").exists()
+
+
+def _main_command() -> list[str]:
+  text = (ROOT / "README.md").read_text()
+  m = re.search(r"python3 -m pip install -e \. && (jaxskel predict [^\n`]+)", text)
+  assert m, "README has no `pip install -e . && jaxskel predict ...` main command"
+  return shlex.split(m.group(1))
+
+
+def test_readme_main_command_writes_a_valid_plausible_rig(tmp_path, monkeypatch,
+                                                          gltf_validator, capsys):
+  argv = _main_command()
+  assert argv[:2] == ["jaxskel", "predict"]
+  mesh_arg = argv[2]
+  out_name = argv[argv.index("-o") + 1]
+  # run from a scratch folder (the output lands there), with the example mesh's absolute path
+  argv[2] = str(ROOT / mesh_arg)
+  monkeypatch.chdir(tmp_path)
+  assert cli.main(argv[1:]) == 0
+  out = tmp_path / out_name
+  assert out.exists(), f"the main command did not write {out_name}"
+  assert out_name in capsys.readouterr().out  # it says where the result is
+  assert_valid(gltf_validator(out))
+  sk = jsk.read_skeleton(out)
+  ref = jsk.read_rig_info(ROOT / mesh_arg.replace(".obj", "_rig.txt")).skeleton
+  mesh = jsk.load_mesh(ROOT / mesh_arg)
+  m = jsk.evaluate(sk, ref, mesh)
+  # A plausible humanoid skeleton: a sensible joint count and joints near the artist's ones
+  # (bounds from the measured result, BUILD_NOTES.md "The shipped default model").
+  assert 12 <= sk.num_joints <= 80, sk.num_joints
+  assert m["cd_joint"] < 6.0 and m["cd_joint2bone"] < 5.0, m
+  lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
+  assert np.all(sk.joints >= lo - 0.02 * (hi - lo).max())
+  assert np.all(sk.joints <= hi + 0.02 * (hi - lo).max())
