@@ -141,9 +141,11 @@ def load_exported(path: str) -> LoadedModel:
   if meta.get("format") != "jaxskel-model/1":
     raise InputError(path, "not a jaxskel model folder")
   mcfg = config.from_dict(model_lib.ModelConfig, meta["model"])
-  abstract = jax.eval_shape(lambda k: dict(zip(("params", "batch_stats"),
-                                               model_lib.init(k, cfg=mcfg))), jax.random.key(0))
-  tree = checkpoint.load_params(os.path.join(path, "params"), abstract)
+  # Restored from the checkpoint's own metadata (numpy leaves): tracing `init` for the
+  # abstract tree would cost 2-4 s of every `jaxskel predict` on a small CPU.
+  tree = checkpoint.load_params(os.path.join(path, "params"))
+  if not isinstance(tree, dict) or set(tree) != {"params", "batch_stats"}:
+    raise InputError(path, "params/ is not a jaxskel parameter tree")
   return LoadedModel(tree["params"], tree["batch_stats"], mcfg, tuple(meta["channels"]), path,
                      dict(meta.get("card") or {}))
 
