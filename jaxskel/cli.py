@@ -162,19 +162,23 @@ def cmd_bind(args) -> int:
   return 0
 
 
-def _warn_features(fn):
-  """Runs fn() turning FeatureWarnings into 'jaxskel: warning:' lines."""
+def _warn_as_lines(fn, category, prefix: str = ""):
+  """Runs fn() turning warnings of `category` into 'jaxskel: warning: PREFIXmessage' lines."""
   import warnings
 
-  from jaxskel.features import FeatureWarning
-
   with warnings.catch_warnings(record=True) as caught:
-    warnings.simplefilter("always", FeatureWarning)
+    warnings.simplefilter("always", category)
     out = fn()
   for w in caught:
-    if issubclass(w.category, FeatureWarning):
-      print(f"jaxskel: warning: {w.message}", file=sys.stderr)
+    if issubclass(w.category, category):
+      print(f"jaxskel: warning: {prefix}{w.message}", file=sys.stderr)
   return out
+
+
+def _warn_features(fn):
+  from jaxskel.features import FeatureWarning
+
+  return _warn_as_lines(fn, FeatureWarning)
 
 
 def cmd_features(args) -> int:
@@ -389,18 +393,9 @@ def cmd_data_export(args) -> int:
 
 
 def _warn_geometric(name: str, fn):
-  """Runs fn() turning the geometric baseline's warnings into 'jaxskel: warning:' lines."""
-  import warnings
-
   from jaxskel.baselines import GeometricWarning
 
-  with warnings.catch_warnings(record=True) as caught:
-    warnings.simplefilter("always", GeometricWarning)
-    out = fn()
-  for w in caught:
-    if issubclass(w.category, GeometricWarning):
-      print(f"jaxskel: warning: {name}: {w.message}", file=sys.stderr)
-  return out
+  return _warn_as_lines(fn, GeometricWarning, prefix=f"{name}: ")
 
 
 def evaluation_pairs(data: str, limit: int | None = None) -> list[tuple[str, str, str]]:
@@ -775,7 +770,7 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--workdir", required=True)
   p.add_argument("--host-devices", type=int, default=None, metavar="N",
                  help="split the CPU into N XLA devices and train data-parallel over them "
-                 "(2 on a 2-core machine trains ~1.3x faster; the batch must divide by N)")
+                 "(2 on a 2-core machine trained 1.1-1.3x faster; the batch must divide by N)")
   p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() "
                  "first (multi-host)")
   p.set_defaults(run=cmd_train, allow_unknown=True)
@@ -856,7 +851,7 @@ def enable_compilation_cache() -> None:
 def set_host_devices(n: int) -> None:
   """Split the CPU into `n` XLA devices (data parallel over them).  On a small CPU one XLA
   device keeps about one core busy in the training step; 2 devices on 2 cores trained the
-  default model ~1.3x faster (BUILD_NOTES.md).  Must run before jax initialises its backend."""
+  default model 1.1-1.3x faster (BUILD_NOTES.md).  Must run before jax initialises its backend."""
   if n < 1:
     raise JaxskelError(f"--host-devices {n}: must be at least 1")
   flag = f"--xla_force_host_platform_device_count={n}"

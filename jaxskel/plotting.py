@@ -47,6 +47,16 @@ def _check_axis(axis: str) -> int:
   return _AXES.index(axis.lower())
 
 
+def _check_index(volume: FeatureVolume, axis: str, index) -> int:
+  """The slice index (default: the middle of the mask), checked against the grid."""
+  n = volume.resolution
+  if index is None:
+    index = default_slice(volume, axis)
+  if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < n:
+    raise InputError(None, f"slice index must be a whole number in 0..{n - 1}, got {index!r}")
+  return int(index)
+
+
 def _slice(a: np.ndarray, axis: int, index: int) -> np.ndarray:
   """A 2-D cross-section oriented for imshow(origin='lower'): rows are the vertical axis."""
   if axis == 0:  # x = const: horizontal z, vertical y
@@ -73,11 +83,7 @@ def plot_cross_sections(volume: FeatureVolume, *, axis: str = "z", index: int | 
 
   a = _check_axis(axis)
   n = volume.resolution
-  if index is None:
-    index = default_slice(volume, axis)
-  if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < n:
-    raise InputError(None, f"slice index must be a whole number in 0..{n - 1}, got {index!r}")
-  index = int(index)
+  index = _check_index(volume, axis, index)
   h = volume.voxel_size
   hor, ver = _plane_axes(a)
   o = volume.origin
@@ -178,11 +184,7 @@ def plot_probability_sections(volume: FeatureVolume, joint_prob: np.ndarray,
 
   a = _check_axis(axis)
   n = volume.resolution
-  if index is None:
-    index = default_slice(volume, axis)
-  if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < n:
-    raise InputError(None, f"slice index must be a whole number in 0..{n - 1}, got {index!r}")
-  index = int(index)
+  index = _check_index(volume, axis, index)
   for name, m in (("joint", joint_prob), ("bone", bone_prob)):
     if np.shape(m) != (n, n, n):
       raise InputError(None, f"{name} map of shape {np.shape(m)}, expected {(n, n, n)}")
