@@ -6,6 +6,7 @@ sweep written by the library's own writers)."""
 from __future__ import annotations
 
 import ast
+import os
 import time
 from pathlib import Path
 
@@ -143,19 +144,38 @@ def training_dirs(tmp_path_factory) -> tuple[str, str]:
 # --------------------------------------------------------------------------------- execution
 
 
+# nbclient runs in a fresh interpreter per notebook: inside the pytest process (after other
+# tests imported IPython and started jax's threads) a kernel's replies were sometimes lost and
+# a cell waited out the whole timeout before the run went on.
+_RUNNER = """
+import sys, time, nbformat
+from nbclient import NotebookClient
+src, dst, cwd, timeout = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+nb = nbformat.read(src, as_version=4)
+t0 = time.perf_counter()
+NotebookClient(nb, timeout=timeout, kernel_name="python3",
+               resources={"metadata": {"path": cwd}}).execute()
+nbformat.write(nb, dst)
+print(f"executed in {time.perf_counter() - t0:.1f} s")
+"""
+
+
 def _execute(name: str, cwd: Path, monkeypatch, env: dict[str, str]):
   pytest.importorskip("nbclient", reason="nbclient is not installed (dev extra)")
   pytest.importorskip("ipykernel", reason="ipykernel is not installed (dev extra)")
-  from nbclient import NotebookClient
+  import subprocess
+  import sys
 
-  for k, v in env.items():
-    monkeypatch.setenv(k, v)
-  nb = _read(name)
-  client = NotebookClient(nb, timeout=CELL_TIMEOUT, kernel_name="python3",
-                          resources={"metadata": {"path": str(cwd)}})
-  t0 = time.perf_counter()
-  client.execute()  # raises CellExecutionError (with the traceback) when a cell fails
-  print(f"{name}.ipynb executed in {time.perf_counter() - t0:.1f} s")
+  import nbformat
+
+  out = cwd / f"{name}.executed.ipynb"
+  proc = subprocess.run([sys.executable, "-c", _RUNNER, str(NOTEBOOKS / f"{name}.ipynb"),
+                         str(out), str(cwd), str(CELL_TIMEOUT)], env={**os.environ, **env},
+                        capture_output=True, text=True, timeout=4 * CELL_TIMEOUT)
+  # a failing cell raises CellExecutionError in the runner, with the cell's traceback
+  assert proc.returncode == 0, f"{name}.ipynb failed:\n{proc.stderr[-3000:]}"
+  print(f"{name}.ipynb {proc.stdout.strip()}")
+  nb = nbformat.read(out, as_version=4)
   for i, cell in enumerate(_code_cells(nb)):
     errors = [o for o in cell.outputs if o.output_type == "error"]
     assert not errors, f"{name}.ipynb cell {i}: {errors}"
