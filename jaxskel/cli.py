@@ -399,19 +399,12 @@ def _warn_geometric(name: str, fn):
 
 
 def evaluation_pairs(data: str, limit: int | None = None) -> list[tuple[str, str, str]]:
-  """(name, NAME.obj, NAME_rig.txt) of every rigged OBJ in `data`, sorted by name; the first
-  `limit` of them when given."""
-  if not os.path.isdir(data):
-    raise InputError(data, "not a directory (--data takes a folder of NAME.obj + NAME_rig.txt)")
+  """(name, NAME.obj, NAME_rig.txt) of every rigged OBJ in `data` (`rig.rigged_obj_pairs`)."""
+  from jaxskel.io.rig import rigged_obj_pairs
+
   if limit is not None and limit < 1:
-    raise JaxskelError(f"evaluate: --limit must be at least 1, got {limit}")
-  objs = sorted(p for p in os.listdir(data) if p.endswith(".obj"))
-  pairs = [(o[:-4], os.path.join(data, o), os.path.join(data, o[:-4] + "_rig.txt"))
-           for o in objs]
-  pairs = [p for p in pairs if os.path.exists(p[2])]
-  if not pairs:
-    raise InputError(data, "no NAME.obj with NAME_rig.txt beside it")
-  return pairs[:limit] if limit else pairs
+    raise JaxskelError(f"--limit must be at least 1, got {limit}")
+  return rigged_obj_pairs(data, limit)
 
 
 def evaluation_predictor(args) -> tuple[Callable, str]:
@@ -595,6 +588,8 @@ def cmd_tune(args) -> int:
   given = {k: getattr(args, k) for k in ("sigmas", "thresholds", "controls", "bandwidths")
            if getattr(args, k) is not None}
   grid = tune.TuneGrid(**given)  # the rest: TuneGrid's defaults
+  if args.limit is not None and args.limit < 1:
+    raise JaxskelError(f"--limit must be at least 1, got {args.limit}")
   chars = tune.characters_in(args.data, limit=args.limit, load_cfg=_load_cfg(args))
   print(f"tuning on {len(chars)} characters, {grid.size} grid points")
   from jaxskel.progress import Progress

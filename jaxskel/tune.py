@@ -144,19 +144,10 @@ def characters_in(folder: str | os.PathLike, *, limit: int | None = None, load_c
                   ) -> list[tuple[str, Mesh, Skeleton]]:
   """Every ``NAME.obj`` with ``NAME_rig.txt`` beside it in `folder` (sorted by name; the
   first `limit`), loaded: (name, mesh, reference skeleton)."""
-  from jaxskel.errors import InputError
   from jaxskel.io import meshes, rig
 
-  folder = os.fspath(folder)
-  if not os.path.isdir(folder):
-    raise InputError(folder, "not a folder")
-  names = sorted(p[:-4] for p in os.listdir(folder)
-                 if p.endswith(".obj") and os.path.exists(os.path.join(folder, p[:-4] + "_rig.txt")))
-  if not names:
-    raise InputError(folder, "no NAME.obj with NAME_rig.txt beside it")
   out = []
-  for name in names[:limit]:
+  for name, obj, rig_path in rig.rigged_obj_pairs(folder, limit):
     kw = {} if load_cfg is None else {"cfg": load_cfg}
-    mesh = meshes.load_mesh(os.path.join(folder, name + ".obj"), **kw)
-    out.append((name, mesh, rig.read_rig_info(os.path.join(folder, name + "_rig.txt")).skeleton))
+    out.append((name, meshes.load_mesh(obj, **kw), rig.read_rig_info(rig_path).skeleton))
   return out

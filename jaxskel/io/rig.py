@@ -396,3 +396,20 @@ def clean_forest(joints: np.ndarray, parents: np.ndarray, weighted: np.ndarray, 
     reparented.append((r, p))
   keep = np.flatnonzero(alive)
   return keep, parents, {"dropped": sorted(dropped), "reparented": reparented}
+
+
+def rigged_obj_pairs(folder: str | os.PathLike, limit: int | None = None
+                     ) -> list[tuple[str, str, str]]:
+  """(name, NAME.obj, NAME_rig.txt) of every OBJ in `folder` with a rig_info file beside it,
+  sorted by name; the first `limit` when given (the layout `evaluate` and `tune` read)."""
+  folder = os.fspath(folder)
+  if not os.path.isdir(folder):
+    raise InputError(folder, "not a directory (expected a folder of NAME.obj + NAME_rig.txt)")
+  if limit is not None and limit < 1:
+    raise InputError(folder, f"limit must be at least 1, got {limit}")
+  pairs = [(o[:-4], os.path.join(folder, o), os.path.join(folder, o[:-4] + "_rig.txt"))
+           for o in sorted(p for p in os.listdir(folder) if p.endswith(".obj"))]
+  pairs = [p for p in pairs if os.path.exists(p[2])]
+  if not pairs:
+    raise InputError(folder, "no NAME.obj with NAME_rig.txt beside it")
+  return pairs[:limit] if limit else pairs
