@@ -228,9 +228,10 @@ def cmd_predict(args) -> int:
       volume = _warn_features(lambda: features.extract(mesh.vertices, mesh.faces, cfg=cfg,
                                                        path=path))
       print(plotting.summary(volume))
-    print("jaxskel: no trained model ships with this version yet, so no skeleton was predicted "
-          f"and {args.output} was not written; pass --checkpoint WORKDIR to use a model you "
-          "trained with `jaxskel train`.", file=sys.stderr)
+    print("jaxskel: this installation has no default model (jaxskel/assets/default_model is "
+          f"missing), so no skeleton was predicted and {args.output} was not written; pass "
+          "--checkpoint WORKDIR to use a model you trained with `jaxskel train`.",
+          file=sys.stderr)
     return 0
   many = len(args.meshes) > 1
   ext = "." + args.format.lstrip(".")
@@ -430,11 +431,15 @@ def evaluation_predictor(args) -> tuple[Callable, str]:
     if path == "default":
       path = predict_lib.default_model_path()
       if path is None:
-        raise JaxskelError("evaluate: --checkpoint default: no trained model ships with this "
-                           "version of jaxskel; pass a training workdir or an exported model")
+        raise JaxskelError("evaluate: --checkpoint default: this installation has no default "
+                           "model; pass a training workdir or an exported model")
     model = predict_lib.load_model(path)
-    cfg = predict_lib.PredictConfig(mst=skeleton.MSTConfig(cost=args.mst_cost or "bone"),
-                                    use_symmetry=not args.no_symmetry)
+    import dataclasses
+
+    # the model's tuned post-processing (its card), with the ablation switches on top
+    cfg = dataclasses.replace(predict_lib.model_config(model),
+                              mst=skeleton.MSTConfig(cost=args.mst_cost or "bone"),
+                              use_symmetry=not args.no_symmetry)
 
     def network(name, mesh):
       return _warn_features(lambda: predict_lib.predict(mesh, model=model, control=args.control,

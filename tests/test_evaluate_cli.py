@@ -93,10 +93,12 @@ def test_checkpoint_options_reach_predict(characters, tmp_path, monkeypatch, cap
 
   loaded, configs = [], []
   monkeypatch.setattr(inference, "default_model_path", lambda: "/the/shipped/model")
-  monkeypatch.setattr(inference, "load_model", lambda path, **kw: loaded.append(path) or "M")
+  stand_in = inference.LoadedModel(None, None, None, (), "stand-in")  # no card: paper values
+  monkeypatch.setattr(inference, "load_model",
+                      lambda path, **kw: loaded.append(path) or stand_in)
 
   def fake_predict(mesh, *, model, control=None, cfg=inference.PredictConfig(), **kw):
-    assert model == "M"
+    assert model is stand_in
     configs.append((control, cfg))
     return types.SimpleNamespace(skeleton=Skeleton(mesh.vertices.mean(0)[None], [-1], ("r",)))
 
@@ -120,7 +122,7 @@ def test_checkpoint_options_reach_predict(characters, tmp_path, monkeypatch, cap
   capsys.readouterr()
   assert cli.main(["evaluate", "--data", str(characters), "--checkpoint", "default", "-o",
                    str(out)]) == 2
-  assert "no trained model ships" in one_error_line(capsys.readouterr().err)
+  assert "has no default model" in one_error_line(capsys.readouterr().err)
 
 
 @pytest.mark.parametrize("argv, needle", [
