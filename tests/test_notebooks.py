@@ -160,7 +160,7 @@ print(f"executed in {time.perf_counter() - t0:.1f} s")
 """
 
 
-def _execute(name: str, cwd: Path, monkeypatch, env: dict[str, str]):
+def _execute(name: str, cwd: Path, env: dict[str, str]):
   pytest.importorskip("nbclient", reason="nbclient is not installed (dev extra)")
   pytest.importorskip("ipykernel", reason="ipykernel is not installed (dev extra)")
   import subprocess
@@ -199,8 +199,8 @@ def _widget_outputs(nb) -> list[dict]:
           for o in m.get("state", {}).get("outputs", [])]
 
 
-def test_inspect_volumes_notebook_runs(tmp_path, monkeypatch, model_path):
-  nb = _execute("inspect_volumes", tmp_path, monkeypatch, {"JAXSKEL_NOTEBOOK_MODEL": model_path})
+def test_inspect_volumes_notebook_runs(tmp_path, model_path):
+  nb = _execute("inspect_volumes", tmp_path, {"JAXSKEL_NOTEBOOK_MODEL": model_path})
   mimes = _mime_types(nb)
   assert mimes.count("image/png") >= 2, mimes  # the channels and the probability maps
   assert (tmp_path / "notebook_outputs" / "channels_z.png").stat().st_size > 0
@@ -211,8 +211,8 @@ def test_inspect_volumes_notebook_runs(tmp_path, monkeypatch, model_path):
   assert widget_mimes.count("image/png") >= 2, widget_mimes
 
 
-def test_skeletons_notebook_runs(tmp_path, monkeypatch, model_path):
-  nb = _execute("skeletons", tmp_path, monkeypatch, {"JAXSKEL_NOTEBOOK_MODEL": model_path})
+def test_skeletons_notebook_runs(tmp_path, model_path):
+  nb = _execute("skeletons", tmp_path, {"JAXSKEL_NOTEBOOK_MODEL": model_path})
   mimes = _mime_types(nb)
   assert "application/vnd.plotly.v1+json" in mimes or any(
       "plotly" in o.get("data", {}).get("text/html", "") for c in _code_cells(nb)
@@ -225,9 +225,9 @@ def test_skeletons_notebook_runs(tmp_path, monkeypatch, model_path):
   assert any("granularity" in o.get("text", "") for o in _widget_outputs(nb))
 
 
-def test_training_notebook_runs(tmp_path, monkeypatch, training_dirs):
+def test_training_notebook_runs(tmp_path, training_dirs):
   workdir, sweep_dir = training_dirs
-  nb = _execute("training", tmp_path, monkeypatch,
+  nb = _execute("training", tmp_path,
                 {"JAXSKEL_NOTEBOOK_WORKDIR": workdir, "JAXSKEL_NOTEBOOK_SWEEP": sweep_dir})
   mimes = _mime_types(nb)
   assert mimes.count("image/png") >= 3, mimes  # losses, val skeletons, sweep
