@@ -185,9 +185,14 @@ def conv3d(x: Array, kernel: Array, *, stride: int = 1, padding: str = "SAME",
       y = conv2d(s.reshape(b * nx, ny, nz, kx * cin), w)
       return y.reshape(b, nx, ny, nz, cout)
     w = jnp.transpose(kernel, (1, 2, 3, 0, 4)).reshape(ky, kz, cin, kx * cout)
-    y = conv2d(x.reshape(b * nx, ny, nz, cin), w).reshape(b, nx, ny, nz, kx, cout)
-    # out[x] = sum_i y[x + i - pad_lo, ..., i, :]
-    y = jnp.pad(y, ((0, 0), pads[0], (0, 0), (0, 0), (0, 0), (0, 0)))
+    # out[x] = sum_i y[x + i - pad_lo, ..., i, :].  The x padding goes on the (Cin-channel)
+    # input, not on the kx·Cout-channel conv output: XLA materialised that padded output as a
+    # separate copy in the full network (a quarter of the 88³ forward), while slices of the
+    # unpadded conv output fuse into the sum and its consumers.
+    if any(pads[0]):
+      x = jnp.pad(x, ((0, 0), pads[0], (0, 0), (0, 0), (0, 0)))
+    nxp = x.shape[1]
+    y = conv2d(x.reshape(b * nxp, ny, nz, cin), w).reshape(b, nxp, ny, nz, kx, cout)
     out = y[:, 0: nx, :, :, 0]
     for i in range(1, kx):
       out = out + y[:, i: i + nx, :, :, i]
