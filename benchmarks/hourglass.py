@@ -209,7 +209,11 @@ def _spawn(args, res, mode):
   cmd = [sys.executable, __file__, f"--{mode}", str(res), "--impl", args.impl, "--dtype",
          args.dtype, "--modules", str(args.modules), "--repeats", str(args.repeats), "--warmup",
          str(args.warmup), "--threads", str(args.threads)] + (["--no-train"] if args.no_train else [])
-  out = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=ROOT)
+  env = None
+  if args.malloc == "tuned":  # the settings `jaxskel` runs with (one process: both peers get them)
+    from jaxskel.model import cpu_process_env
+    env = cpu_process_env()
+  out = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=ROOT, env=env)
   return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -225,6 +229,9 @@ def main(argv=None):
   p.add_argument("--threads", type=int, default=2,
                  help="torch.set_num_threads; 1 also makes XLA single-threaded")
   p.add_argument("--no-train", action="store_true")
+  p.add_argument("--malloc", choices=("tuned", "system"), default="tuned",
+                 help="start the workers with jaxskel.model.CPU_GLIBC_TUNABLES (default, as the "
+                      "jaxskel command runs) or the system's malloc settings")
   p.add_argument("--worker", type=int, help=argparse.SUPPRESS)
   p.add_argument("--rss-worker", type=int, help=argparse.SUPPRESS)
   args = p.parse_args(argv)
@@ -240,6 +247,7 @@ def main(argv=None):
   for res in ([args.resolution] if args.resolution else RESOLUTIONS):
     rec = _spawn(args, res, "worker")
     rec.update(_spawn(args, res, "rss-worker"))
+    rec["malloc"] = args.malloc
     records.append(rec)
     print(f"{res}³ done: forward {rec['jax_forward_s']:.3f}s vs {rec['torch_forward_s']:.3f}s",
           file=sys.stderr, flush=True)

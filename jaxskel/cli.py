@@ -85,8 +85,24 @@ def cmd_info(args) -> int:
     mcfg = getattr(cfg, "model", cfg)
     print(model.describe(cfg=mcfg))
     return 0
+  if args.runtime:
+    import jax
+
+    from jaxskel import model
+    facts = {"jax": jax.__version__, "backend": jax.default_backend(),
+             "devices": [str(d) for d in jax.devices()],
+             "conv_impl_auto": model.resolve_impl("auto"),
+             "xla_flags": os.environ.get("XLA_FLAGS", ""),
+             "malloc_tuned": model.cpu_malloc_tuned(),
+             "glibc_tunables": os.environ.get("GLIBC_TUNABLES", "")}
+    if args.json:
+      print(json.dumps(facts, indent=2))
+    else:
+      for k, v in facts.items():
+        print(f"{k:15s} {v}")
+    return 0
   if args.mesh is None:
-    raise JaxskelError("info: give a MESH or --model CONFIG")
+    raise JaxskelError("info: give a MESH, --model CONFIG or --runtime")
   _overrides(args)
   mesh = meshes.load_mesh(args.mesh, cfg=_load_cfg(args))
   stats = _mesh_stats(mesh.vertices, mesh.faces)
@@ -630,6 +646,8 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--json", action="store_true", help="print the report as JSON")
   p.add_argument("--model", metavar="CONFIG", help="instead of a mesh: print the network of a "
                  "config file (FILE[:ARG]) with per-layer parameter shapes and the total")
+  p.add_argument("--runtime", action="store_true", help="instead of a mesh: print the runtime "
+                 "(jax version and devices, XLA_FLAGS, whether malloc is tuned for the CPU)")
   p.set_defaults(run=cmd_info, allow_unknown=True)
 
   p = sub.add_parser("convert", parents=[common], help="import an artist rig from a skinned "
@@ -866,7 +884,31 @@ def set_host_devices(n: int) -> None:
                          f"XLA_FLAGS={flag})")
 
 
+def reexec_command(environ=None, orig_argv=None, executable=None, platform=None, libc=None):
+  """(executable, argv, env) to re-execute this `jaxskel` process with the glibc malloc settings
+  of `jaxskel.model.CPU_GLIBC_TUNABLES` (they only take effect at process start), or None when
+  they are already set, JAXSKEL_MALLOC=system opts out, or this is not Linux with glibc."""
+  import platform as _platform
+
+  from jaxskel.model import cpu_malloc_tuned, cpu_process_env
+  environ = os.environ if environ is None else environ
+  orig_argv = getattr(sys, "orig_argv", None) if orig_argv is None else orig_argv
+  platform = sys.platform if platform is None else platform
+  libc = _platform.libc_ver()[0] if libc is None else libc
+  if (platform != "linux" or libc != "glibc" or not orig_argv
+      or environ.get("JAXSKEL_MALLOC", "tuned") == "system" or cpu_malloc_tuned(environ)):
+    return None
+  return (executable or sys.executable), list(orig_argv), cpu_process_env(environ)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+  if argv is None:  # the `jaxskel` program itself (not a call from Python): tune malloc first
+    cmd = reexec_command()
+    if cmd is not None:
+      try:
+        os.execve(*cmd)
+      except OSError:
+        pass  # run with the system settings
   parser = build_parser()
   try:
     args, unknown = parser.parse_known_args(argv)

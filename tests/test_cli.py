@@ -82,7 +82,7 @@ def test_bad_inputs_one_line_exit_2(tmp_path):
       (("bind", EXAMPLES / "humanoid.obj", EXAMPLES / "humanoid_rig.txt", "-o",
         tmp_path / "o.fbx"), ["unsupported output format"]),
       (("convert", EXAMPLES / "humanoid.obj", "--rig-out", tmp_path / "r.txt"), ["supported"]),
-      (("info",), ["give a MESH or --model"]),
+      (("info",), ["give a MESH, --model CONFIG or --runtime"]),
       (("train", "--config", "nope.py", "--workdir", tmp_path / "w"), ["not found"]),
       (("train", "--config", EXAMPLES.parent / "experiments" / "configs" / "cpu.py", "--workdir",
         tmp_path / "w", "--cfg.optim.lrr=1"), ["unknown config key", "valid keys"]),
@@ -122,3 +122,54 @@ def test_host_devices_flag(monkeypatch):
     cli_mod.set_host_devices(n + 1)
   with pytest.raises(JaxskelError, match="at least 1"):
     cli_mod.set_host_devices(0)
+
+
+def test_cpu_process_env_merges_glibc_tunables():
+  """The malloc settings are added to GLIBC_TUNABLES; a tunable the user already set keeps its
+  value; the result counts as tuned and adding again changes nothing."""
+  from jaxskel import model
+
+  env = model.cpu_process_env({"GLIBC_TUNABLES": "glibc.malloc.arena_max=4:glibc.foo=1",
+                               "OTHER": "x"})
+  got = env["GLIBC_TUNABLES"].split(":")
+  assert got[:2] == ["glibc.malloc.arena_max=4", "glibc.foo=1"]
+  assert sorted(got[2:]) == sorted(t for t in model.CPU_GLIBC_TUNABLES
+                                   if not t.startswith("glibc.malloc.arena_max="))
+  assert env["OTHER"] == "x"
+  assert model.cpu_malloc_tuned(env) and not model.cpu_malloc_tuned({"OTHER": "x"})
+  assert model.cpu_process_env(env) == env
+  assert model.cpu_process_env({})["GLIBC_TUNABLES"] == ":".join(model.CPU_GLIBC_TUNABLES)
+
+
+def test_reexec_command_conditions():
+  argv = ["/usr/bin/python3", "-m", "jaxskel", "predict", "m.obj"]
+  linux = dict(orig_argv=argv, platform="linux", libc="glibc", executable="/py")
+  exe, got_argv, env = cli.reexec_command(environ={"A": "1"}, **linux)
+  assert (exe, got_argv, env["A"]) == ("/py", argv, "1")
+  from jaxskel import model
+  assert model.cpu_malloc_tuned(env)
+  assert cli.reexec_command(environ=env, **linux) is None  # already tuned: no loop
+  assert cli.reexec_command(environ={"JAXSKEL_MALLOC": "system"}, **linux) is None
+  assert cli.reexec_command(environ={}, **{**linux, "platform": "darwin"}) is None
+  assert cli.reexec_command(environ={}, **{**linux, "libc": ""}) is None  # musl and others
+  assert cli.reexec_command(environ={}, **{**linux, "orig_argv": []}) is None
+
+
+@pytest.mark.skipif(sys.platform != "linux" or __import__("platform").libc_ver()[0] != "glibc",
+                    reason="the malloc settings are glibc tunables (Linux with glibc only)")
+def test_the_command_runs_with_tuned_malloc():
+  """`python -m jaxskel` re-executes itself with the glibc malloc settings (reported by
+  `info --runtime`); JAXSKEL_MALLOC=system runs with the system's."""
+  def runtime(**env):
+    e = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "JAXSKEL_MALLOC")}
+    out = subprocess.run([sys.executable, "-m", "jaxskel", "info", "--runtime", "--json"],
+                         capture_output=True, text=True, env={**e, **env}, check=True)
+    return json.loads(out.stdout)
+
+  from jaxskel import model
+  tuned = runtime()
+  assert tuned["malloc_tuned"] is True
+  assert tuned["glibc_tunables"] == ":".join(model.CPU_GLIBC_TUNABLES)
+  plain = runtime(JAXSKEL_MALLOC="system")
+  assert plain["malloc_tuned"] is False and plain["glibc_tunables"] == ""
+  assert tuned["backend"] == plain["backend"] == "cpu"
