@@ -890,7 +890,7 @@ def reexec_command(environ=None, orig_argv=None, executable=None, platform=None,
   they are already set, JAXSKEL_MALLOC=system opts out, or this is not Linux with glibc."""
   import platform as _platform
 
-  from jaxskel.model import cpu_malloc_tuned, cpu_process_env
+  from jaxskel.runtime import cpu_malloc_tuned, cpu_process_env
   environ = os.environ if environ is None else environ
   orig_argv = getattr(sys, "orig_argv", None) if orig_argv is None else orig_argv
   platform = sys.platform if platform is None else platform

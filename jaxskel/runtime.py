@@ -1,0 +1,78 @@
+"""Process-level CPU runtime settings: XLA flags and glibc malloc tunables, in one place.
+
+No jax import here: the `jaxskel` command consults these before jax starts (XLA reads XLA_FLAGS
+once, when its first backend starts; glibc reads GLIBC_TUNABLES only when a process starts).
+BUILD_NOTES.md, "CPU speed of the hourglass", records what each setting that was tried gained.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+# The one place where jaxskel sets XLA CPU options (see BUILD_NOTES.md, "CPU speed", for what
+# each flag that was tried gained).  Only flags that measurably helped are listed.
+CPU_XLA_FLAGS: tuple[str, ...] = ()
+
+
+def configure_cpu(flags: Sequence[str] | None = None) -> bool:
+  """Adds `flags` (default `CPU_XLA_FLAGS`) to the XLA_FLAGS environment variable unless it
+  already names them.  XLA reads XLA_FLAGS once, when the first backend starts, so call this
+  before the first jax computation (the CLI and the benchmarks do).  Returns False (and changes
+  nothing) when a backend is already running.  A flag set by the user in XLA_FLAGS wins.
+  """
+  import os
+  import sys
+  flags = CPU_XLA_FLAGS if flags is None else tuple(flags)
+  if "jax" in sys.modules:  # (without jax imported no backend can be running)
+    try:
+      from jax._src import xla_bridge
+      if xla_bridge.backends_are_initialized():
+        return False
+    except (ImportError, AttributeError):
+      pass
+  current = os.environ.get("XLA_FLAGS", "")
+  names = {f.split("=")[0] for f in current.split()}
+  extra = [f for f in flags if f.split("=")[0] not in names]
+  if extra:
+    os.environ["XLA_FLAGS"] = " ".join([current, *extra]).strip()
+  return True
+
+
+# glibc malloc settings for CPU runs (the other half of the "one place"; BUILD_NOTES.md, "CPU
+# speed").  XLA's CPU runtime mallocs every buffer of an execution and frees it at the end;
+# glibc serves blocks this large with fresh mmaps, so every call page-faults its whole working
+# set again: 2.3 million faults (9 GB) per 88³ training step, ~0.1 million per forward.  One
+# arena, no mmap and no trimming keep the pages mapped (the process's RSS then stays at its
+# peak).  glibc reads them only when a process starts: `cpu_process_env` is the environment to
+# start one with; the `jaxskel` command re-executes itself with it (JAXSKEL_MALLOC=system to
+# opt out), and benchmarks start their workers with it.
+CPU_GLIBC_TUNABLES: tuple[str, ...] = (
+    "glibc.malloc.arena_max=1",
+    "glibc.malloc.mmap_max=0",
+    "glibc.malloc.trim_threshold=1000000000000",
+)
+
+
+def cpu_process_env(env=None, tunables: Sequence[str] | None = None) -> dict:
+  """A copy of `env` (default os.environ) whose GLIBC_TUNABLES also holds `tunables` (default
+  `CPU_GLIBC_TUNABLES`); a tunable the environment already sets keeps its value."""
+  import os
+  env = dict(os.environ if env is None else env)
+  tunables = CPU_GLIBC_TUNABLES if tunables is None else tuple(tunables)
+  current = [t for t in env.get("GLIBC_TUNABLES", "").split(":") if t]
+  names = {t.split("=")[0] for t in current}
+  extra = [t for t in tunables if t.split("=")[0] not in names]
+  if extra:
+    env["GLIBC_TUNABLES"] = ":".join(current + extra)
+  return env
+
+
+def cpu_malloc_tuned(env=None) -> bool:
+  """Whether `env` (default os.environ, which a process inherits at its start) sets every
+  tunable of `CPU_GLIBC_TUNABLES` (to any value)."""
+  import os
+  env = os.environ if env is None else env
+  names = {t.split("=")[0] for t in env.get("GLIBC_TUNABLES", "").split(":")}
+  return all(t.split("=")[0] in names for t in CPU_GLIBC_TUNABLES)
+
+
