@@ -886,7 +886,7 @@ def set_host_devices(n: int) -> None:
 
 def reexec_command(environ=None, orig_argv=None, executable=None, platform=None, libc=None):
   """(executable, argv, env) to re-execute this `jaxskel` process with the glibc malloc settings
-  of `jaxskel.model.CPU_GLIBC_TUNABLES` (they only take effect at process start), or None when
+  of `jaxskel.runtime.CPU_GLIBC_TUNABLES` (they only take effect at process start), or None when
   they are already set, JAXSKEL_MALLOC=system opts out, or this is not Linux with glibc."""
   import platform as _platform
 
