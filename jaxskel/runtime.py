@@ -41,13 +41,15 @@ def configure_cpu(flags: Sequence[str] | None = None) -> bool:
 # glibc malloc settings for CPU runs (the other half of the "one place"; BUILD_NOTES.md, "CPU
 # speed").  XLA's CPU runtime mallocs every buffer of an execution and frees it at the end;
 # glibc serves blocks this large with fresh mmaps, so every call page-faults its whole working
-# set again: 2.3 million faults (9 GB) per 88³ training step, ~0.1 million per forward.  One
-# arena, no mmap and no trimming keep the pages mapped (the process's RSS then stays at its
-# peak).  glibc reads them only when a process starts: `cpu_process_env` is the environment to
+# set again: 2.3 million faults (9 GB) per 88³ training step, ~0.1 million per forward.  No
+# mmap and no trimming keep the pages mapped (the process's RSS then stays at its peak); two
+# arenas, because a thread arena serves what it cannot fit with mmap anyway (2 arenas: 0.23
+# million faults per 88³ step; unlimited: no change), while a single one made the cpu preset's
+# training step 20 % slower (contention).  glibc reads them only when a process starts: `cpu_process_env` is the environment to
 # start one with; the `jaxskel` command re-executes itself with it (JAXSKEL_MALLOC=system to
 # opt out), and benchmarks start their workers with it.
 CPU_GLIBC_TUNABLES: tuple[str, ...] = (
-    "glibc.malloc.arena_max=1",
+    "glibc.malloc.arena_max=2",
     "glibc.malloc.mmap_max=0",
     "glibc.malloc.trim_threshold=1000000000000",
 )
