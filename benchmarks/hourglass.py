@@ -211,7 +211,7 @@ def _spawn(args, res, mode):
          str(args.warmup), "--threads", str(args.threads)] + (["--no-train"] if args.no_train else [])
   env = None
   if args.malloc == "tuned":  # the settings `jaxskel` runs with (one process: both peers get them)
-    from jaxskel.model import cpu_process_env
+    from jaxskel.runtime import cpu_process_env
     env = cpu_process_env()
   out = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=ROOT, env=env)
   return json.loads(out.stdout.strip().splitlines()[-1])
@@ -230,7 +230,7 @@ def main(argv=None):
                  help="torch.set_num_threads; 1 also makes XLA single-threaded")
   p.add_argument("--no-train", action="store_true")
   p.add_argument("--malloc", choices=("tuned", "system"), default="tuned",
-                 help="start the workers with jaxskel.model.CPU_GLIBC_TUNABLES (default, as the "
+                 help="start the workers with jaxskel.runtime.CPU_GLIBC_TUNABLES (default, as the "
                       "jaxskel command runs) or the system's malloc settings")
   p.add_argument("--worker", type=int, help=argparse.SUPPRESS)
   p.add_argument("--rss-worker", type=int, help=argparse.SUPPRESS)

@@ -31,8 +31,7 @@ def configure_cpu(flags: Sequence[str] | None = None) -> bool:
     except (ImportError, AttributeError):
       pass
   current = os.environ.get("XLA_FLAGS", "")
-  names = {f.split("=")[0] for f in current.split()}
-  extra = [f for f in flags if f.split("=")[0] not in names]
+  extra = _missing(current.split(), flags)
   if extra:
     os.environ["XLA_FLAGS"] = " ".join([current, *extra]).strip()
   return True
@@ -45,9 +44,9 @@ def configure_cpu(flags: Sequence[str] | None = None) -> bool:
 # mmap and no trimming keep the pages mapped (the process's RSS then stays at its peak); two
 # arenas, because a thread arena serves what it cannot fit with mmap anyway (2 arenas: 0.23
 # million faults per 88³ step; unlimited: no change), while a single one made the cpu preset's
-# training step 20 % slower (contention).  glibc reads them only when a process starts: `cpu_process_env` is the environment to
-# start one with; the `jaxskel` command re-executes itself with it (JAXSKEL_MALLOC=system to
-# opt out), and benchmarks start their workers with it.
+# training step 20 % slower (contention).  glibc reads them only when a process starts:
+# `cpu_process_env` is the environment to start one with; the `jaxskel` command re-executes
+# itself with it (JAXSKEL_MALLOC=system to opt out), and benchmarks start their workers with it.
 CPU_GLIBC_TUNABLES: tuple[str, ...] = (
     "glibc.malloc.arena_max=2",
     "glibc.malloc.mmap_max=0",
@@ -55,15 +54,23 @@ CPU_GLIBC_TUNABLES: tuple[str, ...] = (
 )
 
 
-def cpu_process_env(env=None, tunables: Sequence[str] | None = None) -> dict:
-  """A copy of `env` (default os.environ) whose GLIBC_TUNABLES also holds `tunables` (default
-  `CPU_GLIBC_TUNABLES`); a tunable the environment already sets keeps its value."""
+def _missing(current: Sequence[str], wanted: Sequence[str]) -> list[str]:
+  """The `NAME=value` settings of `wanted` whose NAME `current` does not set (the user's wins)."""
+  names = {c.split("=")[0] for c in current}
+  return [w for w in wanted if w.split("=")[0] not in names]
+
+
+def _tunables(env) -> list[str]:
+  return [t for t in env.get("GLIBC_TUNABLES", "").split(":") if t]
+
+
+def cpu_process_env(env=None) -> dict:
+  """A copy of `env` (default os.environ) whose GLIBC_TUNABLES also holds `CPU_GLIBC_TUNABLES`;
+  a tunable the environment already sets keeps its value."""
   import os
   env = dict(os.environ if env is None else env)
-  tunables = CPU_GLIBC_TUNABLES if tunables is None else tuple(tunables)
-  current = [t for t in env.get("GLIBC_TUNABLES", "").split(":") if t]
-  names = {t.split("=")[0] for t in current}
-  extra = [t for t in tunables if t.split("=")[0] not in names]
+  current = _tunables(env)
+  extra = _missing(current, CPU_GLIBC_TUNABLES)
   if extra:
     env["GLIBC_TUNABLES"] = ":".join(current + extra)
   return env
@@ -73,8 +80,4 @@ def cpu_malloc_tuned(env=None) -> bool:
   """Whether `env` (default os.environ, which a process inherits at its start) sets every
   tunable of `CPU_GLIBC_TUNABLES` (to any value)."""
   import os
-  env = os.environ if env is None else env
-  names = {t.split("=")[0] for t in env.get("GLIBC_TUNABLES", "").split(":")}
-  return all(t.split("=")[0] in names for t in CPU_GLIBC_TUNABLES)
-
-
+  return not _missing(_tunables(os.environ if env is None else env), CPU_GLIBC_TUNABLES)
