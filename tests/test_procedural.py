@@ -8,6 +8,7 @@ facing +z, bilateral symmetry with .L/.R pairs.  Determinism is checked down to 
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -59,7 +60,7 @@ def test_skeleton_is_a_tree(sample):
 
 def test_joints_inside_mesh(sample):
   for ch in _all(sample):
-    w = P.winding_numbers(ch.mesh, ch.skeleton.joints)
+    w = P.winding_numbers(P.closed_mesh(ch), ch.skeleton.joints)  # open shells left out
     inside = w > 0.5
     outside = [n for n, ok in zip(ch.skeleton.names, inside) if not ok]
     assert inside.mean() >= 0.95, f"{ch.name}: joints outside the mesh: {outside}"
@@ -78,11 +79,16 @@ def test_skin_weights(sample):
 
 
 def test_mesh_closed_and_oriented(sample):
+  """The closed shells are closed; the open ones (clothes) are flagged in meta["shells"]."""
   for ch in _all(sample):
-    f = ch.mesh.faces
+    f = P.closed_mesh(ch).faces
     assert P._open_edges(f) == 0, f"{ch.name}: edges not shared by exactly two faces"
     assert P._signed_volume(ch.mesh.vertices, f) > 0, ch.name
-    assert 2000 <= len(f) <= 20000, (ch.name, len(f))
+    assert 2000 <= len(ch.mesh.faces) <= 20000, (ch.name, len(ch.mesh.faces))
+    assert ch.meta["open_shells"] == sum(not sh["closed"] for sh in ch.meta["shells"])
+    for sh in ch.meta["shells"]:
+      s0, n = sh["faces"]
+      assert (P._open_edges(ch.mesh.faces[s0:s0 + n]) > 0) == (not sh["closed"]), (ch.name, sh)
   robots = [ch for ch in _all(sample) if ch.category == "robot"]
   assert all(ch.meta["num_components"] > 5 for ch in robots)  # rigid parts, separate pieces
 
@@ -112,6 +118,8 @@ def test_bilateral_symmetry(sample):
     idx = {n: i for i, n in enumerate(sk.names)}
     pairs = 0
     for n, i in idx.items():
+      if n in ch.meta["asymmetric_joints"]:  # a prop's joint has no mirror
+        continue
       if n.endswith((".L", ".R")):
         other = n[:-2] + (".R" if n.endswith(".L") else ".L")
         assert other in idx, f"{ch.name}: {n} has no mirror joint"
@@ -126,7 +134,12 @@ def test_bilateral_symmetry(sample):
       assert pairs >= 2, ch.name
     # the mirrored surface lies on the surface, up to the asymmetries
     mesh = trimesh.Trimesh(v, ch.mesh.faces, process=False)
-    probe = v[:: max(1, len(v) // 1500)] * (-1.0, 1.0, 1.0)
+    sym = np.ones(len(v), bool)  # props are held in one hand: the rest is symmetric
+    for sh in ch.meta["shells"]:
+      if sh["kind"] == "prop":
+        sym[sh["vertices"][0]:sum(sh["vertices"])] = False
+    vs = v[sym]
+    probe = vs[:: max(1, len(vs) // 1500)] * (-1.0, 1.0, 1.0)
     _, d, _ = trimesh.proximity.closest_point(mesh, probe)
     assert d.mean() < 0.008 * ext, f"{ch.name}: mesh not mirror-symmetric ({d.mean() / ext:.4f})"
     assert np.percentile(d, 99) < 0.04 * ext, ch.name
@@ -247,6 +260,7 @@ def test_uniform_remeshing_has_no_joint_density_cue():
   for mode in ("adaptive", "uniform"):
     ch = P.generate(2, category="humanoid", cfg=P.ProceduralConfig(remesh=mode))
     v, f, sk = ch.mesh.vertices, ch.mesh.faces, ch.skeleton
+    f = f[:min([s["faces"][0] for s in ch.meta["shells"]] + [len(f)])]  # the remeshed body
     kids = np.zeros(sk.num_joints, bool)
     kids[sk.parents[sk.parents >= 0]] = True
     e = np.linalg.norm(v[f[:, 0]] - v[f[:, 1]], axis=1)
@@ -287,3 +301,193 @@ def test_render_gallery(tmp_path, sample):
   R = render.view_matrix("front")
   np.testing.assert_allclose(R @ [1.0, 0.0, 0.0], [1.0, 0.0, 0.0], atol=1e-12)
   np.testing.assert_allclose(R @ [0.0, 0.0, 1.0], [0.0, 0.0, 1.0], atol=1e-12)
+
+
+# ================================================================ game-character traits
+
+
+TRAIT_CFG = P.ProceduralConfig(faces=(2000, 3000), resolution=96)
+
+
+def _first(category: str, want, start: int = 0) -> int:
+  """The first seed whose traits satisfy `want`."""
+  for s in range(start, start + 400):
+    if want(P.sample_traits(s, category=category)):
+      return s
+  raise AssertionError(f"no {category} seed with the trait")
+
+
+@pytest.fixture(scope="module")
+def traited():
+  from jaxskel.data import procedural_traits as T
+
+  specs = {
+      "chibi": ("humanoid", lambda t: t.get("chibi") and len(t) == 1),
+      "floating": ("biped", lambda t: t.get("floating_hands") and t.get("floating_feet")),
+      "eyes": ("blob", lambda t: t.get("floating_eyes")),
+      "sword_shield": ("humanoid", lambda t: t.get("prop") == "sword_shield"),
+      "staff": ("fantasy", lambda t: t.get("prop") == "staff"),
+      "robe": ("humanoid", lambda t: t.get("clothes") == "robe"),
+      "cape_hood": ("humanoid", lambda t: t.get("clothes") == "cape_hood"),
+      "antlers_wings": ("quadruped", lambda t: t.get("antlers") and t.get("wings")),
+      "robot_gun": ("robot", lambda t: t.get("prop") == "gun"),
+  }
+  assert set(T.TRAITS) >= {"chibi", "floating_hands", "prop", "clothes"}
+  out = {}
+  for key, (cat, want) in specs.items():
+    s = _first(cat, want)
+    out[key] = P.generate(s, category=cat, cfg=TRAIT_CFG)
+  return out
+
+
+def _labels(ch):
+  import scipy.sparse as sp
+  from scipy.sparse.csgraph import connected_components
+
+  f, n = ch.mesh.faces, len(ch.mesh.vertices)
+  e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
+  A = sp.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+  return connected_components(A, directed=False)[1]
+
+
+def _components_around(ch, point) -> set[int]:
+  """The closed components containing `point` (winding number)."""
+  from jaxskel.io.meshes import Mesh
+
+  lab = _labels(ch)
+  closed = P.closed_mesh(ch)
+  flab = lab[closed.faces[:, 0]]
+  out = set()
+  for c in np.unique(flab):
+    w = P.winding_numbers(Mesh(ch.mesh.vertices, closed.faces[flab == c]), point[None])[0]
+    if w > 0.5:
+      out.add(int(c))
+  return out
+
+
+def test_trait_rates():
+  """Each trait at about its rate (binomial, 3 sigma) over 40 seeds; ordinary characters stay
+  common."""
+  from jaxskel.data import procedural_traits as T
+
+  for cat in ("humanoid", "biped", "quadruped", "blob"):
+    traits = [P.sample_traits(s, category=cat) for s in range(40)]
+    rates = T.RATES[cat]
+    for name in ("chibi", "wings", "antlers", "floating_hands", "floating_eyes", "prop",
+                 "clothes"):
+      p = rates.get(name, 0.0)
+      n = sum(name in t for t in traits)
+      if name == "floating_hands":
+        p = p * (1 + 0.5 * rates.get("chibi", 0.0))
+      assert abs(n - 40 * p) <= 3 * math.sqrt(40 * p * (1 - p)) + 1, (cat, name, n, p)
+    assert sum(not t for t in traits) >= 10, cat          # a quarter at least: no trait at all
+  for cat in ("bird", "fish", "snake", "insect"):
+    assert not any(P.sample_traits(s, category=cat) for s in range(10))
+
+
+def test_traits_in_metadata_and_skeleton(traited):
+  for key, ch in traited.items():
+    assert ch.meta["traits"] == P.sample_traits(ch.seed, category=ch.category), key
+    assert ch.skeleton.names == P.sample_skeleton(ch.seed, category=ch.category,
+                                                  cfg=TRAIT_CFG).names
+  names = set(traited["floating"].skeleton.names)
+  assert {"hand.L", "hand.R", "foot.L", "foot.R"} <= names
+  assert not names & {"elbow.L", "shoulder.L", "knee.L", "hip.L"}  # no arm, no leg
+
+
+def test_trait_characters_every_joint_inside(traited):
+  for key, ch in traited.items():
+    w = P.winding_numbers(P.closed_mesh(ch), ch.skeleton.joints)
+    bad = [n for n, x in zip(ch.skeleton.names, w) if x <= 0.5]
+    assert not bad, (key, bad)
+
+
+def test_trait_skin_weights_cover_every_shell(traited):
+  for key, ch in traited.items():
+    W = ch.rig.weights
+    assert W.shape == (len(ch.mesh.vertices), ch.skeleton.num_joints)
+    assert np.all(np.isfinite(W)) and W.min() >= 0.0
+    np.testing.assert_allclose(W.sum(1), 1.0, atol=1e-9, err_msg=key)
+    assert (W > 0).sum(1).max() <= TRAIT_CFG.max_influences
+
+
+def test_chibi_proportions(traited):
+  ch = traited["chibi"]
+  sk, h = ch.skeleton, ch.meta["height"]
+  head = sk.joints[sk.index("head"), 1]
+  assert 0.3 <= (h - head) / h <= 0.58, (h - head) / h        # the head: 1/3 to 1/2
+  legs = sk.joints[sk.index("hips"), 1] / h
+  assert legs < 0.3, legs                                     # stubby legs
+  normal = P.generate(_first("humanoid", lambda t: not t), category="humanoid", cfg=TRAIT_CFG)
+  nsk, nh = normal.skeleton, normal.meta["height"]
+  assert (nh - nsk.joints[nsk.index("head"), 1]) / nh < 0.2
+
+
+def test_floating_parts_are_separate_components(traited):
+  ch = traited["floating"]
+  sk = ch.skeleton
+  body = _components_around(ch, sk.joints[sk.index("hips")])
+  assert body
+  for j in ("hand.L", "hand.R", "foot.L", "foot.R"):
+    comps = _components_around(ch, sk.joints[sk.index(j)])
+    assert comps and not comps & body, j                      # inside its own shell
+  eyes = traited["eyes"]
+  sh = [s for s in eyes.meta["shells"] if s["kind"] == "eye"]
+  assert len(sh) == 1 and sh[0]["pieces"] == 2 and sh[0]["closed"]
+  s0, n = sh[0]["vertices"]
+  lab = _labels(eyes)
+  assert len(set(lab[s0:s0 + n])) == 2                        # two separate shells
+  body_faces = eyes.mesh.faces[:sh[0]["faces"][0]]
+  from jaxskel.io.meshes import Mesh
+
+  w = P.winding_numbers(Mesh(eyes.mesh.vertices, body_faces), eyes.mesh.vertices[s0:s0 + n])
+  assert w.max() < 0.5                                        # in front of the body, not in it
+
+
+def test_props_overlap_the_hand(traited):
+  from jaxskel.io.meshes import Mesh
+
+  for key in ("sword_shield", "staff", "robot_gun"):
+    ch = traited[key]
+    sk = ch.skeleton
+    props = [s for s in ch.meta["shells"] if s["kind"] == "prop"]
+    assert props and all(s["closed"] for s in props), key
+    body_faces = ch.mesh.faces[:min(s["faces"][0] for s in ch.meta["shells"])]
+    hands = {j for j, n in enumerate(sk.names) if n.startswith(("wrist", "hand"))}
+    for s in props:
+      s0, n = s["vertices"]
+      v = ch.mesh.vertices[s0:s0 + n]
+      w = P.winding_numbers(Mesh(ch.mesh.vertices, body_faces), v)
+      assert (w > 0.5).any(), key                             # part of it inside the hand
+      owners = set(np.flatnonzero(ch.rig.weights[s0:s0 + n].sum(0) > 0))
+      lineage = hands | {j for j in owners if sk.parents[j] in hands}
+      assert owners <= lineage and owners, (key, [sk.names[j] for j in owners])
+    assert len(props) == (2 if key == "sword_shield" else 1)
+
+
+def test_clothes_are_open_shells(traited):
+  for key, kinds in (("robe", {"robe"}), ("cape_hood", {"cape", "hood"})):
+    ch = traited[key]
+    cloth = [s for s in ch.meta["shells"] if not s["closed"]]
+    assert {s["kind"] for s in cloth} == kinds, key
+    assert ch.meta["open_shells"] == len(kinds)
+    assert P._open_edges(ch.mesh.faces) > 0                   # not watertight ...
+    assert P._open_edges(P.closed_mesh(ch).faces) == 0        # ... but the body is closed
+    sk = ch.skeleton
+    for s in cloth:  # skinned to the nearby joints, copied from the body
+      s0, n = s["vertices"]
+      top = np.argmax(ch.rig.weights[s0:s0 + n], 1)
+      names = {sk.names[j] for j in top}
+      if s["kind"] == "hood":
+        assert any(nm.startswith(("head", "neck", "jaw", "ear", "eye")) for nm in names)
+      else:
+        assert len(names) >= 2, (key, names)
+
+
+def test_robot_joints_inside_parts_not_gaps():
+  """Robots are separate rigid parts: every joint lies inside one of them."""
+  for s in range(12):
+    ch = P.generate(s, category="robot", cfg=P.ProceduralConfig(faces=(1500, 2500)))
+    w = P.winding_numbers(ch.mesh, ch.skeleton.joints)
+    bad = [n for n, x in zip(ch.skeleton.names, w) if x <= 0.5]
+    assert not bad, (s, ch.meta["variant"], bad)

@@ -55,6 +55,15 @@ and rigged, at random (`fine_prob`, `fine_rigged_prob`); a character has end joi
 ``Character.meta["fine_parts"]`` records the choices and ``meta["bone_radius_p05"]`` the fifth
 percentile of the bones' radii as a fraction of the longest side (a proxy of the paper's
 granularity parameter, which is the fifth percentile of the shape diameter near the bones).
+
+Game-character traits (`jaxskel.data.procedural_traits`, ``meta["traits"]``, drawn from their
+own random stream at per-category rates): chibi proportions, wings on non-birds, branching
+antlers, floating eyes / hands / feet (separate components with their joints inside), props
+held in a hand (closed shells overlapping it, skinned to the hand or to one joint inside the
+grip) and clothes (skirt, robe, cape, hood: open shells with weights copied from the nearest
+body vertices).  ``meta["shells"]`` lists every shell other than the body with its vertex and
+face ranges and whether it is closed; `closed_mesh` drops the open ones (the joints lie inside
+the closed shells).
 """
 
 from __future__ import annotations
@@ -74,8 +83,9 @@ from jaxskel.io import atomic
 from jaxskel.io.meshes import Mesh, format_obj
 from jaxskel.io.rig import Rig, Skeleton, format_rig_info
 from jaxskel.data.character import Character
+from jaxskel.data import procedural_traits as _traits
 
-GENERATOR_VERSION = "1.0"
+GENERATOR_VERSION = "1.1"
 
 CATEGORIES: tuple[str, ...] = ("humanoid", "biped", "quadruped", "bird", "fish", "snake",
                                "insect", "fantasy", "robot", "blob")
@@ -769,6 +779,16 @@ class _Builder:
     self.cones: list[tuple] = []     # (owner, a, b, ra, rb)
     self.ells: list[tuple] = []      # (owner, c, R, radii)
     self.rigid: list[tuple] = []     # (vertices, faces, weights {joint: per-vertex array})
+    self.rigid_kind: list[str] = []  # per rigid mesh: "body", "eye", "prop", "antler"
+    self.shell_kind = "body"
+    self.traits: dict = {}           # game-character traits (`procedural_traits.draw`)
+    self.trng = np.random.default_rng(0)  # the traits' own random stream
+    self.prop_joint = False
+    self.hands: list[dict] = []      # hands seen by `_arm` (for props)
+    self.body: dict = {}             # torso / head measures (for clothes)
+    self.asymmetric: list[str] = []  # joints with no mirror (props)
+    self.seed = 0
+    self.category_index = 0
     self.bone_radii: list[float] = []
     self.fine: dict[str, str] = {}
     self.ends = bool(rng.random() < cfg.end_joint_prob)
@@ -906,7 +926,8 @@ class _Builder:
     self.ell(owner, (a + b) / 2 + np.asarray(offset), (rw, rt, half), F)
 
   # ---- rigid parts (closed meshes; coordinates in the current frame)
-  def rigid_mesh(self, owner: int | dict, v, f) -> None:
+  def rigid_mesh(self, owner: int | dict, v, f, kind: str | None = None) -> None:
+    self.rigid_kind.append(kind or self.shell_kind)
     v = self.M(v)
     f = np.asarray(f, np.int64)
     if self._side < 0:
@@ -1069,17 +1090,23 @@ def _horn_pair(b: _Builder, head: int, origin, base, d, *, length: float, radius
 
 def _eye_pair(b: _Builder, head: int, origin, centre, radius: float, state: str) -> None:
   """Eyeballs: separate spheres (as in most game characters), rigged or weighted to the head."""
+  floating = bool(b.traits.get("floating_eyes"))
+  if floating and state == "absent":
+    state = b.fine["eyes"] = "geometry"
   if state == "absent":
     return
   origin, centre = np.asarray(origin, np.float64), np.asarray(centre, np.float64)
 
   def eye(sx: float, tag: str) -> None:
     c = origin + centre * np.array([sx, 1.0, 1.0])
+    if floating:  # a separate shell in front of the head, clear of it
+      c = _traits.float_eye(b, c, radius)
     owner = head
     if state == "rigged":
       owner = b.joint("eye" + tag, head, c)
       c = b.L(owner)
     b.sphere(owner, c, radius, n=8)
+    b.rigid_kind[-1] = "eye"
 
   b.pair(eye)
 
@@ -1090,6 +1117,8 @@ def _head_up(b: _Builder, parent: int, base, P: dict, tag: str = "") -> int:
   head = b.joint("head" + tag, parent, base)
   c = b.L(head) + np.array([0.0, head_h * 0.5, head_h * 0.04])
   b.ell(head, c, (hw, head_h * 0.5, hd))
+  if not tag and b._side == 0:
+    b.body["head_c"], b.body["head_r"] = b.M(c), (hw, head_h * 0.5, hd)
   b._touch(head, 0.5 * hw)
   b.end("head_end" + tag, head, c + (0.0, head_h * 0.36, 0.0))
   if P["jaw"]:
@@ -1104,7 +1133,8 @@ def _head_up(b: _Builder, parent: int, base, P: dict, tag: str = "") -> int:
             (math.sin(a), math.cos(a), -0.15), length=P["ear_len"],
             width=P["ear_len"] * P["ear_width"], n=P["ear_segments"], droop=P["ear_droop"],
             state=P["ears"])
-  _horn_pair(b, head, c, (hw * 0.45, head_h * 0.36, -hd * 0.05), (P["horn_out"], 1.0, 0.1),
+  horns = _traits.antler_pair if b.traits.get("antlers") else _horn_pair
+  horns(b, head, c, (hw * 0.45, head_h * 0.36, -hd * 0.05), (P["horn_out"], 1.0, 0.1),
              length=P["horn_len"], radius=P["horn_r"], curl=P["horn_curl"], state=P["horns"])
   x, y = hw * 0.42, head_h * 0.08
   zs = hd * math.sqrt(max(0.05, 1 - (x / hw) ** 2 - (y / (head_h / 2)) ** 2))
@@ -1134,28 +1164,35 @@ def _arm_params(b: _Builder, t: float, human: bool, scale: float = 1.0) -> dict:
 def _arm(b: _Builder, parent: int, shoulder, P: dict, prefix: str = "") -> None:
   """One arm from `shoulder` (left frame): clavicle, shoulder, elbow, wrist, hand, fingers."""
   sh = np.asarray(shoulder, np.float64)
-  if P["clavicle"]:
-    par = b.joint(prefix + "clavicle", parent, (0.03, sh[1] + 0.005, sh[2] + 0.01))
-  else:
-    par = parent
-  shj = b.joint(prefix + "shoulder", par, sh)
-  if P["clavicle"]:
-    b.bone(par, shj, P["ra"] * 0.9, P["ra"])
   d = _dir(P["phi"], -P["theta"])
-  elbow_p = b.L(shj) + d * P["ua"]
-  el = b.joint(prefix + "elbow", shj, elbow_p)
-  b.bone(shj, el, P["ra"], P["rf"])
-  if P["muscle"]:
-    b.ell_seg(shj, b.L(shj) + d * P["ua"] * 0.2, b.L(shj) + d * P["ua"] * 0.75, P["ra"] * 1.15,
-              P["ra"] * 1.05, lateral=(0.0, 0.0, 1.0))
   side_axis = _unit(np.cross(d, (0.0, 1.0, 0.0)))
   d2 = _rot(np.cross(d, side_axis), math.radians(P["bend"])) @ d
   if d2[2] < d[2]:
     d2 = _rot(np.cross(d, side_axis), -math.radians(P["bend"])) @ d
-  wr = b.joint(prefix + "wrist", el, b.L(el) + d2 * P["fa"])
-  b.bone(el, wr, P["rf"], P["rw"])
-  b.ell_seg(el, b.L(el) + d2 * P["fa"] * 0.1, b.L(el) + d2 * P["fa"] * 0.6, P["rf"] * 1.1,
-            P["rf"] * 1.0, lateral=(0.0, 0.0, 1.0))
+  if P.get("floating"):  # a floating hand (no arm): its own component, clear of the body
+    w = sh + d * P["ua"] + d2 * P["fa"]
+    reach = P["palm_len"] + 0.1 * P["hs"]
+    axis_pts = w[None] + d2[None] * np.linspace(-0.2, 1.0, 6)[:, None] * reach
+    w = w + _traits.clear_of_body(b, axis_pts, 1.3 * P["palm_w"] + 0.03, (1.0, -0.25, 0.0))
+    wr = b.joint(prefix + "hand", parent, w)
+  else:
+    if P["clavicle"]:
+      par = b.joint(prefix + "clavicle", parent, (0.03, sh[1] + 0.005, sh[2] + 0.01))
+    else:
+      par = parent
+    shj = b.joint(prefix + "shoulder", par, sh)
+    if P["clavicle"]:
+      b.bone(par, shj, P["ra"] * 0.9, P["ra"])
+    elbow_p = b.L(shj) + d * P["ua"]
+    el = b.joint(prefix + "elbow", shj, elbow_p)
+    b.bone(shj, el, P["ra"], P["rf"])
+    if P["muscle"]:
+      b.ell_seg(shj, b.L(shj) + d * P["ua"] * 0.2, b.L(shj) + d * P["ua"] * 0.75,
+                P["ra"] * 1.15, P["ra"] * 1.05, lateral=(0.0, 0.0, 1.0))
+    wr = b.joint(prefix + "wrist", el, b.L(el) + d2 * P["fa"])
+    b.bone(el, wr, P["rf"], P["rw"])
+    b.ell_seg(el, b.L(el) + d2 * P["fa"] * 0.1, b.L(el) + d2 * P["fa"] * 0.6, P["rf"] * 1.1,
+              P["rf"] * 1.0, lateral=(0.0, 0.0, 1.0))
   # hand frame: d2 along the hand, s toward the thumb (front), n the back of the hand
   s = _unit(np.cross(d2, (0.0, 1.0, 0.0)))
   if s[2] < 0:
@@ -1166,6 +1203,8 @@ def _arm(b: _Builder, parent: int, shoulder, P: dict, prefix: str = "") -> None:
   thick = max(0.45 * pw, 0.012)
   state = P["fingers"]
   R = np.stack([s, n, d2], 1)
+  if not prefix:
+    _traits.record_hand(b, wr, w0 + d2 * pl * 0.5, d2, s, n, length=pl, width=pw, thick=thick)
   if state == "absent":  # mitten hand
     b.ell(wr, w0 + d2 * pl * 0.6, (pw * 1.1, thick * 1.2, pl * 0.85), R)
     b.end(prefix + "hand_end", wr, w0 + d2 * pl * 1.1)
@@ -1212,6 +1251,20 @@ def _leg(b: _Builder, hips: int, P: dict) -> None:
   hx, hy, fl = P["hip_x"], P["hip_y"], P["foot_len"]
   ax = hx + P["splay"]
   foot_h = max(P["ra"] * 1.1, 0.025)
+  if P.get("floating"):  # a floating foot (no leg), its joint inside the heel
+    an = b.joint("foot", hips, (ax, foot_h * 0.6, fl * 0.1))
+    toe = b.joint("toe", an, (ax, foot_h * 0.55, fl * 0.55))
+    b._touch(an, foot_h * 0.5)
+    b.ell(an, (ax, foot_h * 0.55, fl * 0.12), (P["foot_w"], foot_h * 0.55, fl * 0.45))
+    tip = (ax, foot_h * 0.45, fl * 0.85)
+    te = b.end("toe_end", toe, tip)
+    if te is None:
+      b.cone(toe, b.L(toe), tip, foot_h * 0.5, foot_h * 0.42)
+      b._touch(toe, foot_h * 0.5)
+    else:
+      b.bone(toe, te, foot_h * 0.5, foot_h * 0.42)
+    b.ell(toe, (ax, foot_h * 0.45, fl * 0.68), (P["foot_w"] * 1.05, foot_h * 0.45, fl * 0.2))
+    return
   hip = b.joint("hip", hips, (hx, hy, 0.0))
   b.bone(hips, hip, P["rt"] * 0.9, P["rt"])
   if P["digitigrade"]:
@@ -1367,7 +1420,10 @@ def _upper(b: _Builder, base: int, P: dict, spine_name: str = "spine") -> int:
   if P["wings"] is not None:
     WP = P["wings"]
     root = (cw * 0.35, chest_y + 0.03, b0[2] - cd * 0.8)
-    b.pair(lambda sx, tag: _bat_wing(b, chest, root, WP))
+    wing = _bat_wing if WP["kind"] == "bat" else _traits.feather_wing
+    b.pair(lambda sx, tag: wing(b, chest, root, WP))
+  if "hips_y" in b.body:
+    b.body.update(chest_y=chest_y, neck_y=neck_base)
   # neck(s) and head(s)
   nr = (0.032 if human else 0.045) * t
   HP = P["headp"]
@@ -1401,8 +1457,16 @@ def _upright(b: _Builder, style: str, *, arm_pairs: int = 1, heads: int = 1, win
              lower: str = "legs") -> None:
   """Humanoids ("human") and bipedal creatures ("creature"), and the fantasy variants."""
   human = style == "human"
+  T = b.traits
+  if lower != "legs":  # chibi proportions and floating limbs need legs
+    for k in ("chibi", "floating_hands", "floating_feet", "clothes"):
+      T.pop(k, None)
+  chibi = bool(T.get("chibi"))
   t = b.u(0.85, 1.25) if human else b.u(1.0, 1.7)
   head_h = (b.u(0.12, 0.145) if human else b.u(0.17, 0.28)) * (0.8 if heads > 1 else 1.0)
+  if chibi:  # a big head on a small body: the head 1/3 to 1/2 of the height, stubby limbs
+    t *= b.trng.uniform(1.05, 1.3)
+    head_h = b.trng.uniform(0.33, 0.5) * (0.8 if heads > 1 else 1.0)
   cw = b.u(0.085, 0.115) * t
   P = dict(t=t, human=human, top=1.0, head_h=head_h,
            neck_len=b.u(0.025, 0.045) if human else b.u(0.005, 0.03),
@@ -1410,18 +1474,35 @@ def _upright(b: _Builder, style: str, *, arm_pairs: int = 1, heads: int = 1, win
            belly=b.u(0.0, 0.3) if human else b.u(0.2, 1.0), heads=heads,
            head_lean=b.u(15, 35), neck_n=b.randint(1, 2), arm_drop=b.u(0.06, 0.09))
   arm_scale = 1.0 if human else b.u(0.8, 1.2)
+  if chibi:
+    arm_scale *= b.trng.uniform(0.5, 0.7)
+    P["neck_len"] *= 0.4
   P["arms"] = [_arm_params(b, t, human, arm_scale * (1 - 0.1 * k)) for k in range(arm_pairs)]
   for AP in P["arms"][1:]:  # extra arms: fingers modelled at most, not rigged
     AP["fingers"] = "geometry" if AP["fingers"] == "rigged" else AP["fingers"]
+  if T.get("floating_hands"):
+    for AP in P["arms"]:
+      AP["floating"] = True
+      AP["theta"] = min(AP["theta"], 35.0)
   P["wings"] = _wing_params(b, b.u(0.45, 0.8), "bat") if wings else None
+  if T.get("wings") and P["wings"] is None:
+    P["wings"] = _wing_params(b, b.trng.uniform(0.45, 0.8), T["wings"])
+  elif wings and b.trng.random() < 0.4:  # the winged variant: sometimes feathered
+    P["wings"]["kind"] = "feather"
   P["headp"] = _head_params(b, head_h, human)
   if lower == "legs":
     leg = b.u(0.44, 0.5) if human else b.u(0.2, 0.38)
+    if chibi:
+      leg = b.trng.uniform(0.15, 0.24)
     hips = b.joint("hips", None, (0.0, leg + 0.03, 0.0))
     LP = _leg_params(b, t, human, leg, P["hw"] * 0.58)
+    if T.get("floating_feet"):
+      LP["floating"] = True
+    b.body.update(hips_y=leg + 0.03, leg=leg, hw=P["hw"], cd=P["cd"], ww=P["ww"], cw=P["cw"],
+                  z=0.0)
     b.ell(hips, (0.0, leg + 0.02, 0.0), (P["hw"] * 1.05, 0.06 * t, P["cd"] * 1.05))
     b.pair(lambda sx, tag: _leg(b, hips, LP))
-    b.forward = ("ankle.L", "toe.L")
+    b.forward = ("foot.L", "toe.L") if LP.get("floating") else ("ankle.L", "toe.L")
     if b.chance(0.08 if human else 0.5):
       TP = _tail_params(b, n=(2, 8), length=(0.25, 0.7), r0=0.045 * t)
       _tail(b, hips, (0.0, leg - 0.01, -P["cd"] * 0.8), TP)
@@ -1572,7 +1653,8 @@ def _animal_head(b: _Builder, parent: int, pos, d, P: dict) -> int:
   _ear_pair(b, head, top, (hw * 0.55, 0.0, 0.0), (math.sin(ea), math.cos(ea), -0.3),
             length=P["ear_len"], width=P["ear_len"] * P["ear_width"], n=P["ear_segments"],
             droop=P["ear_droop"], state=P["ears"], normal=d)
-  _horn_pair(b, head, top, (hw * 0.35, 0.0, hl * 0.1), (0.6, 1.0, -0.2), length=P["horn_len"],
+  horns = _traits.antler_pair if b.traits.get("antlers") else _horn_pair
+  horns(b, head, top, (hw * 0.35, 0.0, hl * 0.1), (0.6, 1.0, -0.2), length=P["horn_len"],
              radius=P["horn_r"], curl=P["horn_curl"], state=P["horns"])
   eye_c = d * hl * 0.42 + up * hh * 0.4 + F[:, 0] * hw * 0.72
   _eye_pair(b, head, pos, eye_c, P["eye_r"], P["eyes"])
@@ -1625,6 +1707,9 @@ def _build_quadruped(b: _Builder) -> None:
                       r0=Q["rh"] * (0.6 if long else 0.4), pitch0=(-30, 10),
                       bend=(-3, 3) if long else (-5, 12))
     _tail(b, hips, b.L(hips) + (0.0, Q["rh"] * 0.2, -Q["rh"] * 1.0), TP)
+  if b.traits.get("wings"):  # a pegasus / a dragon
+    _traits.add_wings(b, chest, b.L(chest) + (rc * 0.3, rc * 0.75, -rc * 0.3), b.traits["wings"],
+                      b.trng.uniform(0.5, 0.9))
   b.forward = ("hips", "head")
 
 
@@ -2128,6 +2213,9 @@ def _build_robot(b: _Builder) -> None:
       hand_c = b.L(wr) + dh * 0.03
       b.box_seg(wr, b.L(wr) - dh * 0.01, b.L(wr) + dh * 0.06, aw * 1.1, aw * 0.7,
                 lateral=(0.0, 0.0, 1.0), rounding=rnd, n=n)
+      HF = _frame(dh, (0.0, 0.0, 1.0))
+      _traits.record_hand(b, wr, b.L(wr) + dh * 0.025, dh, HF[:, 0], HF[:, 1], length=0.07,
+                          width=aw * 1.1, thick=aw * 0.7)
       if claws == "absent":
         b.end("hand_end", wr, hand_c + dh * 0.02)
         return
@@ -2552,6 +2640,7 @@ def _mesh_character(b: _Builder, cfg: ProceduralConfig, target: int) -> tuple[
   parents = np.asarray(b.parents, np.int64)
   joints = np.asarray(b.pos)
   verts, faces, weights = [], [], []
+  kinds: list[tuple[str, bool]] = []   # (kind, closed) per shell group
   info: dict = {}
   rigid_faces = sum(len(r[1]) for r in b.rigid)
   if b.cones or b.ells:
@@ -2592,21 +2681,72 @@ def _mesh_character(b: _Builder, cfg: ProceduralConfig, target: int) -> tuple[
     verts.append(v)
     faces.append(f)
     weights.append(_skin(parts, v, f, parents, cfg))
+    kinds.append(("body", True))
     info["bone_radii"] = np.maximum(np.asarray(b.bone_radii), cfg.min_radius_cells * h)
   else:
     info["bone_radii"] = np.asarray(b.bone_radii)
-  for v, f, owner in b.rigid:
+  for (v, f, owner), kind in zip(b.rigid, b.rigid_kind):
     W = np.zeros((len(v), J))
     for j, w in owner.items():
       W[:, j] += w
     verts.append(np.asarray(v, np.float64))
     faces.append(np.asarray(f, np.int64))
     weights.append(W)
+    kinds.append((kind, True))
+  if b.traits.get("clothes") and b.cones:
+    rows = int(np.clip(round(math.sqrt(target) / 4), 14, 26))
+    body_v = verts[0]
+    Wb = weights[0] / np.maximum(weights[0].sum(1, keepdims=True), 1e-30)
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(body_v)
+    for kind, v, f in _traits.cloth_shells(b, parts, rows):
+      dist, idx = tree.query(v, k=4)
+      iw = 1.0 / np.maximum(dist, 1e-6)
+      W = np.einsum("nk,nkj->nj", iw / iw.sum(1, keepdims=True), Wb[idx])
+      verts.append(np.asarray(v, np.float64))
+      faces.append(np.asarray(f, np.int64))
+      weights.append(W)
+      kinds.append((kind, False))
   offsets = np.cumsum([0] + [len(v) for v in verts[:-1]])
   V = np.concatenate(verts)
   F = np.concatenate([f + o for f, o in zip(faces, offsets)])
   W = _limit_influences(np.concatenate(weights), cfg.max_influences)
+  # the shells other than the body's, grouped by kind (vertex and face ranges are contiguous)
+  foffsets = np.cumsum([0] + [len(f) for f in faces[:-1]])
+  shells: list[dict] = []
+  for i, (kind, closed) in enumerate(kinds):
+    if kind == "body":
+      continue
+    last = shells[-1] if shells else None
+    if (last is not None and last["kind"] == kind and last["closed"] == closed and
+        last["vertices"][0] + last["vertices"][1] == offsets[i] and kinds[i - 1][0] == kind):
+      last["vertices"][1] += len(verts[i])
+      last["faces"][1] += len(faces[i])
+      last["pieces"] += 1
+    else:
+      shells.append({"kind": kind, "closed": closed, "pieces": 1,
+                     "vertices": [int(offsets[i]), len(verts[i])],
+                     "faces": [int(foffsets[i]), len(faces[i])]})
+  for sh in shells:  # "prop/sword" → kind "prop", name "sword"
+    kind, _, name = sh["kind"].partition("/")
+    sh["kind"] = kind
+    if name:
+      sh["name"] = name
+  info["shells"] = shells
   return V, F, W, info
+
+
+def closed_mesh(character: Character) -> Mesh:
+  """The character's closed shells (the body and every closed part), without the open shells
+  (clothes, capes) listed in ``meta["shells"]``: the surface joints lie inside."""
+  f = character.mesh.faces
+  keep = np.ones(len(f), bool)
+  for sh in character.meta.get("shells", []):
+    if not sh["closed"]:
+      s0, n = sh["faces"]
+      keep[s0:s0 + n] = False
+  return Mesh(character.mesh.vertices, f[keep])
 
 
 def winding_numbers(mesh: Mesh, points: np.ndarray, chunk: int = 2_000_000) -> np.ndarray:
@@ -2667,8 +2807,20 @@ def _build(seed: int, category: str, cfg: ProceduralConfig) -> tuple[_Builder, i
   target = int(round(math.exp(rng.uniform(math.log(lo), math.log(hi)))))
   b = _Builder(rng, cfg)
   b.box_n = int(np.clip(round(math.sqrt(target / 30 / 12)), 2, 8))
+  b.seed, b.category_index = int(seed), CATEGORIES.index(category)
+  b.trng = np.random.default_rng([int(seed), CATEGORIES.index(category), 0x7EA17])
+  b.traits = _traits.draw(b, category)
   _BUILDERS[category](b)
+  _traits.finish(b)
   return b, target
+
+
+def sample_traits(seed: int, *, category: str | None = None,
+                  cfg: ProceduralConfig = ProceduralConfig()) -> dict:
+  """The game-character traits `generate` would give (``meta["traits"]``), without meshing."""
+  category = _check_args(seed, category, cfg)
+  b, _ = _build(seed, category, cfg)
+  return dict(b.traits)
 
 
 def sample_skeleton(seed: int, *, category: str | None = None,
@@ -2705,6 +2857,10 @@ def generate(seed: int, *, category: str | None = None,
       "num_faces": int(len(F)), "num_components": _components(F, len(V)),
       "target_faces": int(target), "remesh": cfg.remesh, "end_joints": bool(b.ends),
       "fine_parts": dict(sorted(b.fine.items())),
+      "traits": dict(sorted(b.traits.items())),
+      "shells": info["shells"],
+      "open_shells": sum(1 for sh in info["shells"] if not sh["closed"]),
+      "asymmetric_joints": sorted(b.asymmetric),
       "forward": list(b.forward) if b.forward else None,
       "bone_radius_p05": float(np.percentile(br, 5) / extent) if len(br) else None,
       "height": float(V[:, 1].max()), "extent": extent,
