@@ -27,6 +27,39 @@ def real_dev_params():
   return REAL_DEV_NAMES or ["<real-dev absent>"]
 
 
+TRAIN_ARTIST = SHARED / "data" / "train-artist"
+
+
+def _train_artist_table() -> dict[str, str]:
+  """name -> original (path under originals/), from the README's "Characters" table."""
+  import re
+
+  readme = TRAIN_ARTIST / "README.md"
+  if not readme.is_file():
+    return {}
+  rows = {}
+  for line in readme.read_text(encoding="utf-8").splitlines():
+    m = re.match(r"\| \d+ \| (\S+) \|.*`([^`]+\.(?:glb|gltf))`", line)
+    if m:
+      rows[m.group(1)] = m.group(2)
+  return rows
+
+
+TRAIN_ARTIST_ORIGINALS = _train_artist_table()
+
+
+@pytest.fixture
+def train_artist() -> Path:
+  if not (TRAIN_ARTIST / "originals").is_dir() or not TRAIN_ARTIST_ORIGINALS:
+    pytest.skip(f"train-artist data not found at {TRAIN_ARTIST} (the ../shared folder is absent)")
+  return TRAIN_ARTIST
+
+
+def train_artist_params():
+  """Parametrisation over the train-artist characters; one skipping case when the data is absent."""
+  return sorted(TRAIN_ARTIST_ORIGINALS) or ["<train-artist absent>"]
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
   return np.random.default_rng(0)

@@ -8,6 +8,7 @@ import struct
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -198,7 +199,8 @@ def test_gltf_structural_errors(tmp_path):
                                               {"children": [0]}]}, pos + idx),
       "does not exist": ({**doc, "nodes": [{"mesh": 3}]}, pos + idx),
       "version": ({**doc, "asset": {"version": "1.0"}}, pos + idx),
-      "extension": ({**doc, "extensionsRequired": ["KHR_draco_mesh_compression"]}, pos + idx),
+      "extension EXT_meshopt": ({**doc, "extensionsRequired": ["EXT_meshopt_compression"]},
+                                pos + idx),
       "binary chunk that is missing": (doc, b""),
   }
   for i, (message, (d, binary)) in enumerate(cases.items()):
@@ -210,6 +212,50 @@ def test_gltf_structural_errors(tmp_path):
   fixed = np.array([0, 1, 2], np.uint32).tobytes()
   good.write_bytes(_glb(doc, pos + fixed))
   assert load_mesh(good).faces.tolist() == [[0, 1, 2]]
+
+
+def test_gltf_draco_primitive(tmp_path):
+  """A KHR_draco_mesh_compression primitive is decoded (DracoPy); the extension's attribute ids
+  name the Draco attributes; the accessors describe the decoded data."""
+  import DracoPy
+
+  sphere = trimesh.creation.icosphere(subdivisions=2)
+  v = np.asarray(sphere.vertices, np.float32)
+  blob = DracoPy.encode(v, np.asarray(sphere.faces, np.uint32), quantization_bits=16)
+  n, m = len(v), len(sphere.faces)
+  doc = {"asset": {"version": "2.0"}, "scenes": [{"nodes": [0]}],
+         "nodes": [{"mesh": 0, "translation": [0, 2, 0]}],
+         "extensionsUsed": ["KHR_draco_mesh_compression"],
+         "extensionsRequired": ["KHR_draco_mesh_compression"],
+         "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1, "extensions": {
+             "KHR_draco_mesh_compression": {"bufferView": 0, "attributes": {"POSITION": 0}}}}]}],
+         "buffers": [{"byteLength": len(blob)}],
+         "bufferViews": [{"buffer": 0, "byteLength": len(blob)}],
+         "accessors": [{"componentType": 5126, "count": n, "type": "VEC3"},
+                       {"componentType": 5125, "count": 3 * m, "type": "SCALAR"}]}
+  path = tmp_path / "draco.glb"
+  path.write_bytes(_glb(doc, blob))
+  mesh = load_mesh(path)
+  assert len(mesh.faces) == m and len(mesh.vertices) == n
+  dist, _ = cKDTree(v + [0, 2, 0]).query(mesh.vertices)
+  assert dist.max() < 1e-3
+  bad = {**doc, "accessors": [{**doc["accessors"][0], "count": n + 1}, doc["accessors"][1]]}
+  path.write_bytes(_glb(bad, blob))
+  with pytest.raises(InputError, match="Draco attribute POSITION decodes to"):
+    load_mesh(path)
+  path.write_bytes(_glb(doc, b"\x01" * len(blob)))
+  with pytest.raises(InputError, match="corrupt Draco data"):
+    load_mesh(path)
+
+
+def test_weld_tolerance():
+  v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1e-9, 0, 0], [0.5, 0.5, 0]], float)
+  f = np.array([[0, 1, 2], [3, 1, 4]])
+  wv, wf, index = meshes.weld(v, f)
+  assert len(wv) == 5
+  wv, wf, index = meshes.weld(v, f, tolerance=1e-6)
+  assert len(wv) == 4 and index.tolist() == [0, 1, 2, 0, 3]
+  np.testing.assert_array_equal(wv[0], [0, 0, 0])  # the first occurrence's position
 
 
 # ---------------------------------------------------------------------------- property based

@@ -139,3 +139,38 @@ def test_clean_forest():
   keep2, new_parents2, report2 = clean_forest(joints, parents, weighted, drop_helpers=False)
   assert report2["dropped"] == [] and len(keep2) == 8
   assert new_parents2[4] == 2 and new_parents2[6] == 1 and new_parents2[3] == 0
+
+
+def test_clean_forest_helper_names_and_unweighted_roots():
+  """The train-artist rules: ``PT.*`` pole targets, camelCase ``...IK`` bones and KayKit
+  ``control-*`` / ``IK-*`` chains are helpers; an unweighted extra root is dropped when cleaning
+  and hangs from the main root otherwise; a weighted extra root goes to the nearest joint."""
+  names = ["root", "hips", "leg.l", "foot.l", "kneeIK.l", "PT.L", "control-toe-roll.l",
+           "IK-foot.l", "heelIK.l", "Foot.L", "FootBack.R", "Pelvis", "PTarm"]
+  joints = np.array([[0, 0, 0], [0, 1, 0], [0.2, 0.5, 0], [0.2, 0, 0], [0.2, 0.5, 1],
+                     [0.2, 0.5, 2], [0.2, 0, 0.3], [0.2, 0, 0.1], [0.2, 0, -0.1], [0.2, 0, 0.05],
+                     [0.25, 0, 0], [0, 1.1, 0], [0, 1.2, 0]], float)
+  parents = np.array([-1, 0, 1, 2, 0, 0, 0, 6, 6, -1, -1, 1, 1])
+  weighted = np.array([0, 1, 1, 1, 0, 0, 0, 0, 0, 0, 1, 0, 0], bool)
+  keep, new_parents, report = clean_forest(joints, parents, weighted, names=names)
+  dropped = {names[j] for j in report["dropped"]}
+  assert dropped == {"kneeIK.l", "PT.L", "control-toe-roll.l", "IK-foot.l", "heelIK.l", "Foot.L"}
+  assert [names[k] for k in keep] == ["root", "hips", "leg.l", "foot.l", "FootBack.R", "Pelvis",
+                                      "PTarm"]
+  assert report["reparented"] == [(10, 3)]  # FootBack.R (weighted) -> nearest joint foot.l
+  keep2, new_parents2, report2 = clean_forest(joints, parents, weighted, names=names,
+                                              drop_helpers=False)
+  assert len(keep2) == len(names) and report2["dropped"] == []
+  assert new_parents2[9] == 0 and new_parents2[10] == 3  # Foot.L (unweighted) -> the root
+
+
+def test_helper_name_pattern():
+  import re
+
+  helpers = ["IK-foot.l", "kneeIK.l", "handIK.r", "PT.L", "PT_R", "PoleTarget.L", "control-x",
+             "IKBackLeg.L", "Ctrl_hand", "leg_ik"]
+  ordinary = ["Pelvis", "Spike", "HIKE", "BIKER", "Optic", "PTarm", "Hips", "toes.l", "kick"]
+  for n in helpers:
+    assert re.search(rig.HELPER_NAME, n), n
+  for n in ordinary:
+    assert not re.search(rig.HELPER_NAME, n), n

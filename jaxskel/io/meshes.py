@@ -87,15 +87,25 @@ def normalize(vertices: np.ndarray) -> tuple[np.ndarray, Transform]:
   return t.apply(v), t
 
 
-def weld(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-  """Merges vertices with identical coordinates, keeping first-occurrence order.
+def weld(vertices: np.ndarray, faces: np.ndarray, *, tolerance: float = 0.0
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """Merges coincident vertices, keeping first-occurrence order (and first-occurrence positions).
 
-  Returns (vertices, faces, index) with ``new_vertices[index] == old_vertices``.
+  ``tolerance`` 0 merges identical coordinates only; a positive ``tolerance`` merges vertices
+  whose coordinates round to the same point of a grid with spacing ``tolerance`` × the
+  bounding-box diagonal (the glTF import's rule: exporters leave seams ~1e-7 apart).
+
+  Returns (vertices, faces, index) with ``new_vertices[index] ≈ old_vertices``.
   """
   v = np.ascontiguousarray(vertices, np.float64)
   if len(v) == 0:
     return v, faces, np.zeros(0, np.int64)
-  _, first, inverse = np.unique(v + 0.0, axis=0, return_index=True, return_inverse=True)
+  key = v + 0.0
+  if tolerance > 0:
+    diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+    if diag > 0 and np.isfinite(diag):
+      key = np.round(v / (tolerance * diag)) + 0.0
+  _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
   inverse = inverse.reshape(-1)
   order = np.argsort(first)
   rank = np.empty_like(order)

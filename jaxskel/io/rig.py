@@ -326,7 +326,29 @@ def subset_rig(rig: Rig, keep: np.ndarray, parents: np.ndarray) -> Rig:
   return Rig(skeleton, weights)
 
 
-HELPER_NAME = r"(?i)(^|[^a-z])(ik|pole|target|ctrl|control|helper)"
+# A helper bone's name: a word starting with IK / pole / target / ctrl / control / helper (any
+# case: ``IK-foot.l``, ``PoleTarget.L``, ``control-toe-roll.r``), a camelCase ``...IK`` word
+# (KayKit ``kneeIK.l``, ``handIK.r``) or a ``PT`` word (Quaternius pole targets ``PT.L``).
+HELPER_NAME = (r"(?i:(^|[^a-z])(ik|pole|target|ctrl|control|helper))"
+               r"|[a-z]IK(?![a-z])|(^|[^A-Za-z])PT(?![a-z])")
+
+
+def _tree_roots(parents: np.ndarray, alive: np.ndarray) -> np.ndarray:
+  """The root of each alive joint's tree (-1 for the others), in linear time without recursion;
+  `parents` must be a forest over the alive joints (no cycles)."""
+  n = len(parents)
+  root = np.full(n, -1, np.int64)
+  for start in np.flatnonzero(alive):
+    if root[start] >= 0:
+      continue
+    path, k = [], int(start)
+    while root[k] < 0 and parents[k] >= 0:
+      path.append(k)
+      k = int(parents[k])
+    r = root[k] if root[k] >= 0 else k
+    root[k] = r
+    root[path] = r
+  return root
 
 
 def clean_forest(joints: np.ndarray, parents: np.ndarray, weighted: np.ndarray, *,
@@ -342,8 +364,12 @@ def clean_forest(joints: np.ndarray, parents: np.ndarray, weighted: np.ndarray, 
      box ``bounds`` (2 × 3), by more than ``outside_margin`` of its diagonal.  An unweighted leaf
      near the shape with an ordinary name (an end joint, a spare body bone such as the Goleling's
      ``Body1`` just below its floating body) is kept: it is still a joint an artist placed.
+     Then (still ``drop_helpers``) every extra tree of the forest that no vertex is weighted to
+     is dropped whole (a detached unweighted bone such as the Quaternius mechs' ``Foot.L``).
   2. The tree with the most joints is the main tree; every other root (a weighted helper such as
-     an IK bone, or a detached body joint) is re-parented to the nearest joint of the main tree.
+     an IK bone, or a detached body joint) is re-parented to the nearest joint of the main tree,
+     except that an extra tree no vertex is weighted to (kept when not ``drop_helpers``) hangs
+     from the main tree's root (the reference conversions' ``_rig_full`` files).
 
   Args:
     joints: J × 3 positions.  parents: J parent indices, -1 for each root (a forest).
@@ -377,18 +403,29 @@ def clean_forest(joints: np.ndarray, parents: np.ndarray, weighted: np.ndarray, 
       changed = True
   # Trees of the remaining forest.
   roots = [int(r) for r in np.flatnonzero(alive & (parents < 0))]
-  tree_of = np.full(len(parents), -1, np.int64)
-  for j in np.flatnonzero(alive):
-    k = j
-    while parents[k] >= 0:
-      k = parents[k]
-    tree_of[j] = k
-  sizes = {r: int(np.sum(tree_of == r)) for r in roots}
-  main = max(roots, key=lambda r: (sizes[r], -r))
-  in_main = np.flatnonzero(tree_of == main)
+  tree_of = _tree_roots(parents, alive)
+  sizes = np.bincount(tree_of[alive], minlength=len(parents))
+  main = max(roots, key=lambda r: (int(sizes[r]), -r))
+  if drop_helpers:
+    tree_weighted = np.zeros(len(parents), bool)
+    tree_weighted[tree_of[np.asarray(weighted, bool) & alive]] = True
+    for r in roots:
+      if r != main and not tree_weighted[r]:
+        members = np.flatnonzero(alive & (tree_of == r))
+        alive[members] = False
+        dropped.extend(int(j) for j in members)
+    roots = [r for r in roots if alive[r]]
+  in_main = np.flatnonzero(alive & (tree_of == main))
+  w_alive = np.asarray(weighted, bool) & alive
+  tree_weighted = np.zeros(len(parents), bool)
+  tree_weighted[tree_of[w_alive]] = True
   reparented = []
   for r in roots:
     if r == main:
+      continue
+    if not tree_weighted[r]:  # an unweighted extra tree (kept without drop_helpers): the root
+      parents[r] = main
+      reparented.append((r, main))
       continue
     d = np.linalg.norm(joints[in_main] - joints[r], axis=1)
     p = int(in_main[np.argmin(d)])
