@@ -122,9 +122,14 @@ def forward_kinematics(skeleton: Skeleton, local_rotations: np.ndarray) -> np.nd
 
 def linear_blend_skinning(vertices: np.ndarray, weights: np.ndarray, transforms: np.ndarray
                           ) -> np.ndarray:
-  """v' = Σ_k w_k G_k v."""
-  blended = np.einsum("nk,kij->nij", weights, transforms[:, :3, :])  # (N, 3, 4)
-  return np.einsum("nij,nj->ni", blended[:, :, :3], vertices) + blended[:, :, 3]
+  """v' = Σ_k w_k G_k v, with the weights of each vertex normalised to sum 1; a vertex with no
+  weight at all (game assets have a few) stays where it is."""
+  w = np.asarray(weights, np.float64)
+  total = w.sum(1, keepdims=True)
+  w = np.where(total > 0, w / np.where(total > 0, total, 1.0), 0.0)
+  blended = np.einsum("nk,kij->nij", w, transforms[:, :3, :])  # (N, 3, 4)
+  out = np.einsum("nij,nj->ni", blended[:, :, :3], vertices) + blended[:, :, 3]
+  return np.where(total > 0, out, vertices)
 
 
 def pose(mesh: Mesh, rig: Rig, rotations: np.ndarray) -> tuple[Mesh, Skeleton]:
@@ -222,6 +227,54 @@ def self_penetration(mesh: Mesh, rng: np.random.Generator, *, samples: int = 200
 
 
 # ------------------------------------------------------------------------------------ variants
+
+
+# ------------------------------------------------------------------------------ coarsening
+
+
+def coarsen(skeleton: Skeleton, bone_diameters: np.ndarray, rng: np.random.Generator, *,
+            mirror: np.ndarray | None = None, keep_range: tuple[float, float] = (0.25, 0.8),
+            min_joints: int = 3) -> tuple[np.ndarray, float] | None:
+  """A coarser rig of the same shape, in the sense of the paper's granularity: every subtree
+  whose bones all run through parts no thicker than a threshold τ is removed (fingers, ear
+  and tail tips, thin fins first; a thin bone with a thick part below it stays); bilateral
+  partners (`mirror`) go together; the root stays.
+
+  `bone_diameters`: (bones, samples) local shape diameters along each bone, in
+  ``skeleton.bones`` order (`jaxskel.data.dataset.bone_diameters`); a bone's diameter is their
+  median.  τ is drawn among the values that keep between ``keep_range`` of the joints (and at
+  least `min_joints`).  Returns (kept joint indices in increasing order, τ), or None when no τ
+  gives such a rig (a chain whose bones are all alike, a tiny rig)."""
+  n = skeleton.num_joints
+  bones = skeleton.bones
+  if n < min_joints + 1 or len(bones) == 0 or len(bone_diameters) != len(bones):
+    return None
+  diam = np.full(n, np.inf)
+  diam[bones[:, 1]] = np.median(bone_diameters, axis=1)
+  if mirror is not None:
+    m = np.asarray(mirror)
+    partner = np.where(m >= 0, m, np.arange(n))
+    diam = np.minimum(diam, diam[partner])
+  order = skeleton.depth_first_order()
+  submax = diam.copy()  # the thickest bone in each joint's subtree (its own bone included)
+  for j in order[::-1]:
+    p = skeleton.parents[j]
+    if p >= 0:
+      submax[p] = max(submax[p], submax[j])
+  candidates = np.unique(submax[np.isfinite(submax)])
+  options = []
+  for tau in candidates:
+    removed = np.zeros(n, bool)
+    for j in order:
+      p = skeleton.parents[j]
+      removed[j] = p >= 0 and (removed[p] or submax[j] <= tau)
+    kept = int((~removed).sum())
+    if kept >= min_joints and keep_range[0] * n <= kept <= keep_range[1] * n:
+      options.append((np.flatnonzero(~removed), float(tau)))
+  if not options:
+    return None
+  keep, tau = options[int(rng.integers(len(options)))]
+  return keep, tau
 
 
 @dataclasses.dataclass(frozen=True)

@@ -355,16 +355,27 @@ def cmd_data_build(args) -> int:
     elif args.source == "gltf":
       items += dataset.gltf_items(d)
     else:
-      items += dataset.folder_items(d, args.source)
+      items += dataset.folder_items(d, args.source, split_by=args.split_by)
   if not items:
     raise JaxskelError("data build: no characters found")
   cfg = dataset.BuildConfig(resolution=args.resolution, seed=args.seed, augment=args.augment,
-                            max_joints=args.max_joints)
+                            max_joints=args.max_joints, coarse=args.coarse,
+                            split_fractions=args.split)
   manifest = dataset.build(items, args.out, cfg=cfg, workers=args.workers, log=print)
   rate = manifest["last_build"]["characters_per_second"]
   if rate:
     print(f"throughput: {rate * 60:.1f} characters/minute with {args.workers} worker(s)")
   return 0
+
+
+def _fractions(text: str) -> tuple[float, float, float]:
+  try:
+    parts = tuple(float(x) for x in text.split(","))
+  except ValueError:
+    parts = ()
+  if len(parts) != 3 or any(not (p >= 0) for p in parts) or sum(parts) <= 0:
+    raise argparse.ArgumentTypeError(f"{text!r}: expected three fractions TRAIN,VAL,TEST")
+  return parts
 
 
 def cmd_data_stats(args) -> int:
@@ -727,7 +738,8 @@ def build_parser() -> argparse.ArgumentParser:
   q.add_argument("--source", required=True, choices=("procedural", "makehuman", "rignet", "gltf",
                                                      "folder"))
   q.add_argument("dirs", nargs="*", metavar="DIR", help="input folders (procedural/makehuman: "
-                 "generated files; rignet: RigNet layout; gltf: skinned .glb files)")
+                 "generated files; rignet: RigNet layout; gltf: skinned .glb/.gltf files, "
+                 "searched recursively, split by skeleton template)")
   q.add_argument("-n", type=int, default=None, help="procedural/makehuman: generate N in-process")
   q.add_argument("--seed", type=int, default=0)
   q.add_argument("--category", default=None)
@@ -737,6 +749,13 @@ def build_parser() -> argparse.ArgumentParser:
   q.add_argument("--workers", type=int, default=1)
   q.add_argument("--augment", type=int, default=5, help="variants per training character")
   q.add_argument("--max-joints", type=int, default=192)
+  q.add_argument("--split", type=_fractions, default=(0.8, 0.1, 0.1), metavar="TR,VA,TE",
+                 help="train/val/test fractions by identity (default 0.8,0.1,0.1)")
+  q.add_argument("--split-by", choices=("identity", "template"), default="identity",
+                 help="folder sources: split by character identity or by skeleton template "
+                 "(gltf sources always split by template)")
+  q.add_argument("--coarse", type=int, default=0, help="coarsened-rig copies per training record "
+                 "(same shape, joints of the thinnest parts removed: teaches the granularity)")
   q.set_defaults(run=cmd_data_build)
   q = dsub.add_parser("gallery", help="a PNG with one procedural character per category")
   q.add_argument("-o", "--output", required=True, help="output .png")

@@ -53,7 +53,10 @@ class BuildConfig:
   split_fractions: train/val/test fractions by identity.  augment: variants per training
   character (0 = none; the paper made up to 5).  granularity_percentile: the paper's 5th
   percentile of the shape diameter near the bones.  shard_bytes: target shard size.
-  max_joints: characters with more joints are skipped (the training batch pads to this)."""
+  max_joints: characters with more joints are skipped (the training batch pads to this).
+  coarse: coarsened copies of every training record (`augment.coarsen`: the same shape with
+  the joints in its thinnest parts removed and a larger granularity), so the network sees
+  one shape with rigs of several granularities — what teaches it to use its control input."""
 
   resolution: int = 88
   seed: int = 0
@@ -62,6 +65,7 @@ class BuildConfig:
   granularity_percentile: float = 5.0
   shard_bytes: int = 256 << 20
   max_joints: int = 192
+  coarse: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,12 +134,36 @@ def _load_makehuman(body: int, rig: str):
   return ch.mesh, ch.rig
 
 
-def folder_items(directory: str | os.PathLike, source: str = "folder") -> list[Item]:
-  """Every NAME.obj in a folder (with NAME_rig.txt and optionally NAME.json)."""
+def folder_items(directory: str | os.PathLike, source: str = "folder", *,
+                 split_by: str = "identity") -> list[Item]:
+  """Every NAME.obj in a folder (with NAME_rig.txt and optionally NAME.json).  split_by
+  "template": characters whose rigs share a joint-name set share a split (their identity is
+  the template), as for artist packs that reuse one rig."""
   d = Path(directory)
   if not d.is_dir():
     raise InputError(d, "not a directory")
-  return [it for it in (_folder_item(p, source) for p in sorted(d.glob("*.obj"))) if it]
+  if split_by not in ("identity", "template"):
+    raise JaxskelError(f"split_by {split_by!r}: 'identity' or 'template'")
+  items = [it for it in (_folder_item(p, source) for p in sorted(d.glob("*.obj"))) if it]
+  if split_by == "template":
+    out = []
+    for it in items:
+      names = _rig_joint_names(str(d / f"{it.name}_rig.txt"))
+      template = template_of(names) if names else it.name
+      out.append(dataclasses.replace(it, identity=f"template_{template}",
+                                     meta={**it.meta, "template": template}))
+    items = out
+  return items
+
+
+def _rig_joint_names(path: str) -> list[str]:
+  """The joint names of a rig_info file ('joints NAME x y z' lines), [] when unreadable."""
+  try:
+    with open(path, encoding="utf-8", errors="replace") as f:
+      return [line.split()[1] for line in f if line.startswith("joints ") and
+              len(line.split()) >= 2]
+  except OSError:
+    return []
 
 
 def rignet_items(directory: str | os.PathLike) -> list[Item]:
@@ -164,16 +192,34 @@ def rignet_items(directory: str | os.PathLike) -> list[Item]:
   return out
 
 
-def gltf_items(directory: str | os.PathLike) -> list[Item]:
-  from jaxskel.io import gltf
+def template_of(names) -> str:
+  """A skeleton template's label: a hash of its sorted joint-name set (characters of one pack
+  that share a rig share it)."""
+  return hashlib.sha256("\n".join(sorted(names)).encode()).hexdigest()[:12]
 
+
+def gltf_items(directory: str | os.PathLike) -> list[Item]:
+  """Every skinned .glb / .gltf under `directory` (recursively).  A character's name is its
+  path below the folder joined by ``_``; its identity (the split key) is its skeleton
+  template, so characters of one pack that share a rig land in one split and validation
+  measures rigs the model never saw.  Files that do not import are kept as items (the build
+  logs and skips them)."""
   d = Path(directory)
   if not d.is_dir():
     raise InputError(d, "not a directory")
   out = []
-  for p in sorted(list(d.glob("*.glb")) + list(d.glob("*.gltf"))):
+  paths = sorted(p for p in d.rglob("*") if p.suffix.lower() in (".glb", ".gltf") and p.is_file())
+  for p in paths:
+    rel = p.relative_to(d).with_suffix("")
+    name = "_".join(rel.parts)
     load = functools.partial(_load_gltf, str(p))
-    out.append(Item(p.stem, p.stem, "gltf", "gltf", load))
+    try:
+      _, r = _load_gltf(str(p))
+      template = template_of(r.skeleton.names)
+    except JaxskelError:
+      template = name
+    out.append(Item(name, f"template_{template}", "gltf", "gltf", load,
+                    {"path": str(rel.with_suffix(p.suffix)), "template": template}))
   return out
 
 
@@ -218,24 +264,39 @@ def split_of(identity: str, *, seed: int, fractions=(0.8, 0.1, 0.1)) -> str:
 # ------------------------------------------------------------------------------------- records
 
 
+def bone_diameters(volume, skeleton, *, samples_per_bone: int = 16) -> np.ndarray:
+  """(bones, samples) local shape diameters at the surface voxels nearest to dense samples on
+  each bone (`skeleton.bones` order); (0, 1) when the skeleton has no bone or no surface."""
+  from scipy.spatial import cKDTree
+
+  surf = np.argwhere(volume.surface & (volume.lsd > 0))
+  bones = skeleton.bones
+  if len(surf) == 0 or len(bones) == 0:
+    return np.zeros((0, 1))
+  p = skeleton.joints
+  t = np.linspace(0, 1, samples_per_bone)[:, None, None]
+  pts = (p[bones[:, 0]][None] * (1 - t) + p[bones[:, 1]][None] * t)  # S × B × 3
+  idx = volume.input_to_index(pts.reshape(-1, 3))
+  _, nearest = cKDTree(surf).query(idx)
+  values = volume.lsd[tuple(surf[nearest].T)].reshape(samples_per_bone, len(bones))
+  return values.T
+
+
 def granularity(volume, skeleton, *, percentile: float = 5.0, samples_per_bone: int = 16
                 ) -> float:
   """The paper's training-time granularity: the given percentile of the local shape diameter at
   the surface points nearest to the bones.  Bones are sampled densely; for each sample the
   nearest surface voxel (one that records a shape diameter) gives its diameter."""
-  from scipy.spatial import cKDTree
+  values = bone_diameters(volume, skeleton, samples_per_bone=samples_per_bone)
+  if values.size == 0:
+    if len(skeleton.bones) == 0 and np.any(volume.surface & (volume.lsd > 0)):
+      # One joint: the diameter at the surface nearest to it.
+      from scipy.spatial import cKDTree
 
-  surf = np.argwhere(volume.surface & (volume.lsd > 0))
-  if len(surf) == 0:
+      surf = np.argwhere(volume.surface & (volume.lsd > 0))
+      _, k = cKDTree(surf).query(volume.input_to_index(skeleton.joints))
+      return float(np.percentile(volume.lsd[tuple(surf[k].T)], percentile))
     return 0.0
-  p = skeleton.joints
-  bones = skeleton.bones
-  t = np.linspace(0, 1, samples_per_bone)[:, None, None]
-  pts = (p[bones[:, 0]][None] * (1 - t) + p[bones[:, 1]][None] * t).reshape(-1, 3) if len(
-      bones) else p
-  idx = volume.input_to_index(pts)
-  _, nearest = cKDTree(surf).query(idx)
-  values = volume.lsd[tuple(surf[nearest].T)]
   return float(np.percentile(values, percentile))
 
 
@@ -259,6 +320,7 @@ def process_item(item: Item, *, cfg: BuildConfig, out_dir: str, split: str) -> d
   """Computes every variant of one character and writes items/NAME.vK.npz, then NAME.json.
   Returns the marker dict.  Raises on unusable input (the caller logs and skips)."""
   from jaxskel import augment, features
+  from jaxskel.io import rig as rig_lib
   from jaxskel.io.meshes import Mesh
 
   t0 = time.perf_counter()
@@ -282,20 +344,43 @@ def process_item(item: Item, *, cfg: BuildConfig, out_dir: str, split: str) -> d
   mirror = augment.mirror_pairs(sk)
   records = []
   items_dir = os.path.join(out_dir, "items")
+
+  def write(vol, s, mirror, kind, params, floor=0.0):
+    g = max(granularity(vol, s, percentile=cfg.granularity_percentile), floor)
+    inside = float(np.mean(_inside(vol, s)))
+    data = encode_record(vol, s, mirror=mirror, granularity_value=g)
+    k = len(records)
+    atomic.write_bytes(os.path.join(items_dir, f"{item.name}.v{k}.npz"), data)
+    records.append({"variant": k, "kind": kind, "granularity": g, "joints_inside": inside,
+                    "num_joints": s.num_joints, "params": params})
+
   for k, (m, s, kind, params) in enumerate(versions):
     import warnings
 
     with warnings.catch_warnings():
       warnings.simplefilter("ignore", features.FeatureWarning)
       vol = features.extract(m.vertices, m.faces, cfg=fcfg)
-    g = granularity(vol, s, percentile=cfg.granularity_percentile)
-    inside = float(np.mean(_inside(vol, s)))
-    data = encode_record(vol, s, mirror=mirror, granularity_value=g)
-    atomic.write_bytes(os.path.join(items_dir, f"{item.name}.v{k}.npz"), data)
-    records.append({"variant": k, "kind": kind, "granularity": g, "joints_inside": inside,
-                    "params": params})
+    first = len(records)
+    write(vol, s, mirror, kind, params)
+    if split == "train" and cfg.coarse > 0:
+      diam = bone_diameters(vol, s)
+      for c in range(cfg.coarse):
+        rng = np.random.default_rng([cfg.seed, _stable_int(item.name), k, c, 0xC0A5])
+        got = augment.coarsen(s, diam, rng, mirror=mirror)
+        if got is None:
+          break
+        keep, tau = got
+        new_index = np.full(s.num_joints, -1, np.int64)
+        new_index[keep] = np.arange(len(keep))
+        sub = rig_lib.subset_rig(rig_lib.Rig(s), keep, s.parents).skeleton
+        sub_mirror = np.where(mirror[keep] >= 0, new_index[np.maximum(mirror[keep], 0)], -1)
+        # Every part thinner than τ lost its bones, so the rig is coarser than τ by
+        # construction; the paper's 5th percentile alone can stay low when one kept bone
+        # passes a thin shell (clothes over a torso), hence the floor.
+        write(vol, sub, sub_mirror, "coarse", {"of": first, "tau": tau}, floor=tau)
   marker = {"name": item.name, "identity": item.identity, "category": category,
             "source": item.source, "split": split, "num_joints": sk.num_joints,
+            "template": item.meta.get("template") or template_of(sk.names),
             "records": records, "seconds": time.perf_counter() - t0, "meta": item.meta}
   atomic.write_text(os.path.join(items_dir, f"{item.name}.json"), json.dumps(marker))
   return marker
@@ -428,7 +513,9 @@ def pack(out_dir: str, *, cfg: BuildConfig) -> dict:
           index.write(json.dumps({"name": m["name"], "identity": m["identity"],
                                   "variant": r["variant"], "kind": r["kind"],
                                   "category": m["category"], "source": m["source"],
-                                  "num_joints": m["num_joints"], "granularity": r["granularity"],
+                                  "num_joints": r.get("num_joints", m["num_joints"]),
+                                  "granularity": r["granularity"],
+                                  "template": m.get("template") or m["identity"],
                                   "shard": files[-1]}) + "\n")
           count += 1
     if shard is not None:
