@@ -49,6 +49,12 @@ class ModelConfig:
   control: how the granularity scalar becomes the control map: "dense" (a learned linear map to
     the full bottleneck map, position dependent) or "tile" (a learned 4-vector tiled over space).
   use_control: False removes the granularity input (the paper's "no control" ablation).
+  control_encoding: how the granularity value g enters the network: "raw" (g itself, as the
+    paper's code) or "log" (standardised log, clipped: ``clip((log(max(g, 1e-4)) −
+    control_log_mean) / control_log_std, ±control_clip)``).  Raw values span 0.004–0.07 in the
+    training data, too narrow a range for the dense layer to pick up in a short run: the model
+    trained that way ignored its control.  control_log_mean / control_log_std: the training
+    data's statistics of log g (set by the preset from a built dataset, `jaxskel data stats`).
   in_channels: input channels (5: sdf, k1, k2, lsd, density; fewer for channel ablations).
   conv_impl: convolution formulation, see `jaxskel.model.conv3d` ("auto": "wide_out" on the CPU,
     "xla" (lax's own 3D conv, cuDNN on a GPU) elsewhere; every choice shares one parameter tree).
@@ -66,6 +72,10 @@ class ModelConfig:
   stacking: str = "previous"
   control: str = "dense"
   use_control: bool = True
+  control_encoding: str = "raw"
+  control_log_mean: float = 0.0
+  control_log_std: float = 1.0
+  control_clip: float = 3.0
   in_channels: int = 5
   conv_impl: str = "auto"
   dtype: str = "float32"
@@ -83,6 +93,10 @@ class ModelConfig:
       raise ValueError(f"control {self.control!r}: use 'dense' or 'tile'")
     if self.conv_impl not in CONV_IMPLS:
       raise ValueError(f"conv_impl {self.conv_impl!r}: use one of {CONV_IMPLS}")
+    if self.control_encoding not in ("raw", "log"):
+      raise ValueError(f"control_encoding {self.control_encoding!r}: use 'raw' or 'log'")
+    if not self.control_log_std > 0 or not self.control_clip > 0:
+      raise ValueError("control_log_std and control_clip must be > 0")
 
 
 CONV_IMPLS = ("auto", "xla", "slices", "slices_cat", "slices_out", "wide_out", "im2col")
@@ -471,13 +485,23 @@ class Hourglass(_Ctx):
     return nn.relu(self.bn(train, name=f"BatchNorm_{k}")(x))
 
   def control_map(self, control, spatial):
-    c = jnp.asarray(control, jnp.float32).reshape(-1, 1)
+    c = encode_control(control, cfg=self.cfg).reshape(-1, 1)
     f = self.cfg.control_features
     if self.cfg.control == "dense":
       m = nn.Dense(int(np.prod(spatial)) * f, name="control_dense")(c)
       return m.reshape(-1, *spatial, f)
     v = nn.Dense(f, name="control_dense")(c)
     return jnp.broadcast_to(v[:, None, None, None, :], (c.shape[0], *spatial, f))
+
+
+def encode_control(control, *, cfg: ModelConfig):
+  """The granularity as the network sees it (``cfg.control_encoding``): a pure function of the
+  value, so training and inference always agree."""
+  c = jnp.asarray(control, jnp.float32)
+  if cfg.control_encoding == "raw":
+    return c
+  z = (jnp.log(jnp.maximum(c, 1e-4)) - cfg.control_log_mean) / cfg.control_log_std
+  return jnp.clip(z, -cfg.control_clip, cfg.control_clip)
 
 
 class SkeletonNet(_Ctx):

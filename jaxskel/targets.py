@@ -30,17 +30,26 @@ class TargetConfig:
   bone touches only the voxels within ``cutoff`` σ of it: ~100× less work than the dense maps
   for a typical skeleton padded to 192 joints); "device" computes them densely inside the
   jitted step with `heatmaps`.  cutoff: window radius in σ (values beyond are below
-  exp(-cutoff²/2): 3.4e-4 at 4σ)."""
+  exp(-cutoff²/2): 3.4e-4 at 4σ).
+  outside: what a joint outside the shape's mask (a game rig's root on the floor between the
+  feet, a bone in the air below a floating body) becomes in the targets: "keep" (its Gaussian
+  stays where it is, so the masked loss sees at most its tail) or "snap" (it moves to the
+  nearest mask voxel, with its bones, so the network learns to put it on the shape where the
+  masked soft-NMS can find it; `snap_to_mask`).  Host targets only; the references a model is
+  judged against always keep their joints (BUILD_NOTES, "Joints outside the shape")."""
 
   sigma: float = 1.0
   where: str = "host"
   cutoff: float = 4.0
+  outside: str = "keep"
 
   def __post_init__(self):
     if self.where not in ("host", "device"):
       raise ValueError(f"targets.where {self.where!r}: 'host' or 'device'")
     if not self.sigma > 0 or not self.cutoff > 0:
       raise ValueError("targets.sigma and targets.cutoff must be > 0")
+    if self.outside not in ("keep", "snap"):
+      raise ValueError(f"targets.outside {self.outside!r}: 'keep' or 'snap'")
 
 
 def _grid_points(grid: int) -> Array:
@@ -169,3 +178,33 @@ def heatmaps_numpy(joints: np.ndarray, parents: np.ndarray, *, grid: int,
     sl = tuple(slice(lo[k], hi[k]) for k in range(3))
     np.maximum(bmap[sl], v, out=bmap[sl])
   return jmap, bmap
+
+
+def outside_mask(joints: np.ndarray, mask: np.ndarray) -> np.ndarray:
+  """(J,) bool: the joints (voxel coordinates) whose nearest voxel is not in `mask` (or that lie
+  off the grid)."""
+  joints = np.asarray(joints, np.float64).reshape(-1, 3)
+  idx = np.rint(joints).astype(np.int64)
+  on = np.all((idx >= 0) & (idx < np.asarray(mask.shape)), axis=1)
+  out = ~on
+  k = np.flatnonzero(on)
+  out[k] = ~mask[tuple(idx[k].T)]
+  return out
+
+
+def snap_to_mask(joints: np.ndarray, mask: np.ndarray) -> np.ndarray:
+  """Joints (voxel coordinates) with every joint outside `mask` moved to the centre of the
+  nearest mask voxel (Euclidean, from the distance transform's feature indices); the others
+  unchanged.  An empty mask changes nothing."""
+  joints = np.asarray(joints, np.float64).reshape(-1, 3)
+  out = outside_mask(joints, mask)
+  if not out.any() or not mask.any():
+    return joints
+  from scipy import ndimage
+
+  near = ndimage.distance_transform_edt(~mask, return_distances=False, return_indices=True)
+  g = np.asarray(mask.shape) - 1
+  idx = np.clip(np.rint(joints[out]).astype(np.int64), 0, g)
+  snapped = joints.copy()
+  snapped[out] = np.stack([near[a][tuple(idx.T)] for a in range(3)], -1).astype(np.float64)
+  return snapped

@@ -52,7 +52,10 @@ class DataConfig:
   batch_size: global batch.  max_joints: padding of the skeleton arrays.  mirror_prob:
   probability of the x-mirror random_map.  num_threads / prefetch: grain read threads and
   prefetch buffer.  train_split / val_split: split names.  val_limit: at most this many
-  validation records per evaluation (None: all)."""
+  validation records per evaluation (None: all).  balance_power: each training record is
+  drawn with weight (records sharing its skeleton template)^-power (0: uniform; 0.5 keeps a
+  33-character pack that reuses one rig from dominating an epoch).  dir_weights: the share
+  of each dataset of ``dir`` in the training stream (empty: proportional to its size)."""
 
   dir: str = ""
   batch_size: int = 4
@@ -65,10 +68,14 @@ class DataConfig:
   val_limit: int | None = None
   channels: tuple[int, ...] = (0, 1, 2, 3, 4)
   build_procedural: int = 0
+  balance_power: float = 0.0
+  dir_weights: tuple[float, ...] = ()
 
   def __post_init__(self):
     if not self.channels or any(not 0 <= c < 5 for c in self.channels):
       raise ValueError(f"channels {self.channels}: indices into (sdf, k1, k2, lsd, density)")
+    if not self.balance_power >= 0 or any(not w > 0 for w in self.dir_weights):
+      raise ValueError("balance_power must be >= 0 and dir_weights > 0")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,7 +106,13 @@ class OptimConfig:
 class TrainConfig:
   """steps: total optimizer steps.  eval_every / checkpoint_every / log_every: in steps.
   keep: checkpoints kept besides the best.  seed: parameter init and dropout
-  (``fold_in(key(seed), step)``) and the data order."""
+  (``fold_in(key(seed), step)``) and the data order.
+  init_from: a model folder (``jaxskel export-model``, or the shipped one: "default") whose
+  parameters and batch statistics start a new run (fresh optimizer, step 0; warm start).
+  resume_from: a checkpoints folder to resume from when the workdir has none (a run carried
+  across machines in the repository: params, batch statistics and optimizer state).
+  stop_after_minutes: end the run cleanly, with a checkpoint, after this much wall time (0:
+  off); the schedule still runs to ``steps``, and rerunning the command goes on."""
 
   steps: int = 1000
   eval_every: int = 200
@@ -108,8 +121,13 @@ class TrainConfig:
   keep: int = 3
   seed: int = 0
   val_skeletons: int = 8
+  init_from: str = ""
+  resume_from: str = ""
+  stop_after_minutes: float = 0.0
 
   def __post_init__(self):
+    if not self.stop_after_minutes >= 0:
+      raise ValueError(f"stop_after_minutes {self.stop_after_minutes} < 0")
     if self.val_skeletons < 0:
       raise ValueError(f"val_skeletons {self.val_skeletons} < 0")
 
@@ -366,21 +384,74 @@ def train_dataset(cfg: ExperimentConfig):
   if len(source) < cfg.data.batch_size:
     raise JaxskelError(f"{cfg.data.dir}: {len(source)} training records, fewer than one batch "
                        f"of {cfg.data.batch_size}")
-  ds = (grain.MapDataset.source(source).seed(cfg.train.seed).shuffle().repeat()
+  weights = sampling_weights(source, cfg.data, num_dirs=len(data_dirs(cfg)))
+  base = grain.MapDataset.source(source)
+  if weights is not None:
+    order = weighted_epoch(weights, seed=cfg.train.seed)
+    base = grain.MapDataset.range(len(order)).map(_Take(source, order))
+  ds = (base.seed(cfg.train.seed).shuffle().repeat()
         .random_map(_RandomMap(cfg.data.mirror_prob)))
   if cfg.targets.where == "host":
     ds = ds.map(_AddTargets(cfg.model.grid, cfg.targets))
   return ds.batch(cfg.data.batch_size, drop_remainder=True), source
 
 
+def sampling_weights(source, cfg: DataConfig, *, num_dirs: int = 1) -> np.ndarray | None:
+  """Per-record draw weights of the training stream (None: uniform): template balancing
+  (``balance_power``) times the datasets' shares (``dir_weights``), each dataset's weights
+  summing to its share."""
+  if not cfg.balance_power and not cfg.dir_weights:
+    return None
+  parts = list(getattr(source, "sources", [source]))
+  if cfg.dir_weights and len(cfg.dir_weights) != len(parts):
+    raise JaxskelError(f"data.dir_weights has {len(cfg.dir_weights)} values for {len(parts)} "
+                       "datasets")
+  out = []
+  for k, part in enumerate(parts):
+    groups = [row.get("template") or row.get("identity") or row.get("name") for row in part.index]
+    counts: dict = {}
+    for g in groups:
+      counts[g] = counts.get(g, 0) + 1
+    w = np.array([counts[g] ** -cfg.balance_power for g in groups], np.float64)
+    share = cfg.dir_weights[k] if cfg.dir_weights else len(part)
+    out.append(w / w.sum() * share if len(w) else w)
+  w = np.concatenate(out)
+  return w / w.sum()
+
+
+def weighted_epoch(weights: np.ndarray, *, seed: int) -> np.ndarray:
+  """One epoch of record indices (as many as records) drawn by systematic sampling with the
+  given weights: each record appears ⌊n·w⌋ or ⌈n·w⌉ times; seeded, so every process and every
+  resumed run sees the same stream."""
+  n = len(weights)
+  u = np.random.default_rng([seed, 0xBA1]).uniform()
+  edges = np.cumsum(weights) / np.sum(weights)
+  return np.minimum(np.searchsorted(edges, (np.arange(n) + u) / n, side="right"), n - 1)
+
+
+class _Take:
+  """grain map: position → record order[position] of the source."""
+
+  def __init__(self, source, order):
+    self.source, self.order = source, np.asarray(order)
+
+  def __call__(self, i):
+    return self.source[int(self.order[int(i)])]
+
+
 class _AddTargets:
-  """grain map: the joint and bone target maps of one example (`targets.heatmaps_numpy`)."""
+  """grain map: the joint and bone target maps of one example (`targets.heatmaps_numpy`),
+  joints outside the mask snapped onto it first when ``cfg.outside == "snap"``."""
 
   def __init__(self, grid: int, cfg: targets.TargetConfig):
     self.grid, self.cfg = grid, cfg
 
   def __call__(self, ex: dict) -> dict:
     valid = np.asarray(ex["joint_valid"], bool)
+    if self.cfg.outside == "snap":
+      joints = np.asarray(ex["joints"], np.float32).copy()
+      joints[valid] = targets.snap_to_mask(joints[valid], np.asarray(ex["mask"], bool))
+      ex = {**ex, "joints": joints}
     jt, bt = targets.heatmaps_numpy(np.asarray(ex["joints"])[valid],
                                     np.asarray(ex["parents"])[valid], grid=self.grid,
                                     cfg=self.cfg)
@@ -508,8 +579,18 @@ def fit(cfg: ExperimentConfig, workdir: str, *, log: Callable[[str], None] | Non
   ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), keep=cfg.train.keep, log=log)
   cfg_dict = config_lib.to_dict(cfg)
   restored = ckpt.restore(abstract_state(cfg=cfg))
+  if restored is None and cfg.train.resume_from:
+    if not os.path.isdir(cfg.train.resume_from):
+      raise JaxskelError(f"train.resume_from {cfg.train.resume_from!r}: no such folder")
+    with Checkpointer(cfg.train.resume_from, keep=cfg.train.keep, log=log) as carried:
+      restored = carried.restore(abstract_state(cfg=cfg))
+    if restored is None:
+      raise JaxskelError(f"train.resume_from {cfg.train.resume_from!r}: no loadable checkpoint")
+    log(f"carrying {cfg.name} over from {cfg.train.resume_from} (step {restored[2]})")
   if restored is None:
     state = create_state(jax.random.key(cfg.train.seed), cfg=cfg)
+    if cfg.train.init_from:
+      state = warm_start(state, cfg.train.init_from, log=log)
     start = 0
     log(f"starting {cfg.name}: {model.num_params(state.params):,} parameters, "
         f"{jax.device_count()} device(s) ({jax.devices()[0].platform})")
@@ -527,6 +608,8 @@ def fit(cfg: ExperimentConfig, workdir: str, *, log: Callable[[str], None] | Non
   bar = Progress(cfg.train.steps, "training", unit="steps", start=start) if progress else None
   best = None
   t_last, last_step = time.perf_counter(), start
+  deadline = (time.perf_counter() + 60 * cfg.train.stop_after_minutes
+              if cfg.train.stop_after_minutes else None)
   step = start
   summary = {"start_step": start}
   try:
@@ -534,7 +617,7 @@ def fit(cfg: ExperimentConfig, workdir: str, *, log: Callable[[str], None] | Non
       batch = shard_batch(next(it), mesh)
       state, metrics = train_step(state, batch)
       step += 1
-      last = step == cfg.train.steps
+      last = step == cfg.train.steps or (deadline is not None and time.perf_counter() > deadline)
       log_now = step % cfg.train.log_every == 0 or last
       eval_now = bool(val) and (step % cfg.train.eval_every == 0 or last)
       save_now = step % cfg.train.checkpoint_every == 0 or last or eval_now
@@ -562,6 +645,10 @@ def fit(cfg: ExperimentConfig, workdir: str, *, log: Callable[[str], None] | Non
         ckpt.save(step, jax.device_get(state), meta={
             "config": cfg_dict, "data_iterator": {"next_batch": step}, "step": step},
             metrics=None if val_loss is None else {"val_loss": val_loss})
+      if last and step < cfg.train.steps:
+        log(f"stopping at step {step} after {cfg.train.stop_after_minutes:g} minutes "
+            "(train.stop_after_minutes); rerun the same command to go on")
+        break
   finally:
     if bar:
       bar.close()
@@ -569,6 +656,29 @@ def fit(cfg: ExperimentConfig, workdir: str, *, log: Callable[[str], None] | Non
     ckpt.close()
   summary.update(final_step=step, best_val_loss=best, state=state)
   return summary
+
+
+def warm_start(state: TrainState, path: str, *, log: Callable[[str], None]) -> TrainState:
+  """`state` with parameters and batch statistics from a model folder (``"default"``: the
+  shipped model); every array must match in shape (a different architecture is an error)."""
+  from jaxskel import inference
+
+  if path == "default":
+    path = inference.default_model_path() or ""
+    if not path:
+      raise JaxskelError("train.init_from='default': no model ships with this installation")
+  loaded = inference.load_model(path)
+  new = {"params": loaded.params, "batch_stats": loaded.batch_stats}
+  old = {"params": state.params, "batch_stats": state.batch_stats}
+  if jax.tree_util.tree_structure(new) != jax.tree_util.tree_structure(old) or any(
+      np.shape(a) != np.shape(b) for a, b in zip(jax.tree_util.tree_leaves(new),
+                                                 jax.tree_util.tree_leaves(old))):
+    raise JaxskelError(f"train.init_from {path!r}: its parameters do not match this model")
+  new = jax.tree_util.tree_map(lambda a, b: jnp.asarray(a, b.dtype), new, old)
+  log(f"warm start from {loaded.source}")
+  # Adam's moments start at zero whatever the parameters, so the fresh state's optimizer
+  # state stays valid.
+  return state.replace(params=new["params"], batch_stats=new["batch_stats"])
 
 
 def read_metrics(workdir: str) -> list[dict]:

@@ -8,11 +8,24 @@ per example, far beyond a 2-core budget; 48³ keeps the paper's three stride-2 l
 (48 → 24 → 12 → 6) with limbs still 2–3 voxels thick.  One module: in the paper's ablation
 (supplementary Table "number of hourglass modules") going from 1 to 4 modules gains 0.6 points
 of CD-joint, while here every module adds ~2 s to a training step, so on a fixed CPU budget
-one module gets twice the optimizer steps of two.  The default data is procedural creatures
-plus MakeHuman bodies (all rigs), both built at 48³:
+one module gets twice the optimizer steps of two.  The default data is the artist-rigged
+game characters of ``../shared/data/train-artist`` (split by skeleton template), procedural
+creatures and MakeHuman bodies (all rigs), built at 48³ with one coarsened-rig copy of every
+training record (what teaches the granularity input):
 
-    jaxskel data build --source procedural -n 200 --resolution 48 --augment 1 --out data/proc-48
-    jaxskel data build --source makehuman -n 50 --resolution 48 --augment 0 --out data/mh-48
+    jaxskel data build --source gltf ../shared/data/train-artist/originals --split 0.85,0.15,0 \
+        --resolution 48 --augment 3 --coarse 1 --workers 2 --out data/artist-48
+    jaxskel data build --source procedural -n 200 --resolution 48 --augment 1 --coarse 1 \
+        --workers 2 --out data/proc-48
+    jaxskel data build --source makehuman -n 50 --resolution 48 --augment 0 --coarse 1 \
+        --workers 2 --out data/mh-48
+
+The granularity enters as a standardised log (``control_encoding="log"``; mean and spread of
+log g over those training records), joints outside the shape are snapped onto it in the
+targets (``targets.outside="snap"``), each skeleton template's records are drawn with weight
+1/√(its records) and the artist data is half of the stream.  The run starts from the
+previously shipped model's parameters (``train.init_from="default"``) and may span machines:
+``--cfg.train.resume_from=experiments/state/cpu`` carries it from the committed state.
 
 See BUILD_NOTES.md for the measurements behind the choice and the run that trained the
 shipped model.
@@ -21,17 +34,22 @@ shipped model.
 import dataclasses
 
 from jaxskel.model import ModelConfig
+from jaxskel.targets import TargetConfig
 from jaxskel.train import DataConfig, ExperimentConfig, OptimConfig, TrainConfig
 
 
 def get_config(arg=None):
   cfg = ExperimentConfig(
       name="cpu",
-      model=ModelConfig(grid=48, num_modules=1),
-      optim=OptimConfig(lr=1e-3, weight_decay=1e-4, schedule="cosine", warmup_steps=100,
+      model=ModelConfig(grid=48, num_modules=1, control_encoding="log", control_log_mean=-3.7,
+                        control_log_std=1.2),
+      targets=TargetConfig(outside="snap"),
+      optim=OptimConfig(lr=5e-4, weight_decay=1e-4, schedule="cosine", warmup_steps=100,
                         grad_clip_norm=1.0),
-      data=DataConfig(dir="data/proc-48,data/mh-48", batch_size=4, max_joints=192),
-      train=TrainConfig(steps=2000, eval_every=250, checkpoint_every=250, log_every=10),
+      data=DataConfig(dir="data/artist-48,data/proc-48,data/mh-48", batch_size=4,
+                      max_joints=192, balance_power=0.5, dir_weights=(2.0, 1.0, 1.0)),
+      train=TrainConfig(steps=2400, eval_every=200, checkpoint_every=200, log_every=10,
+                        init_from="default"),
   )
   if arg == "runlocal":
     cfg = dataclasses.replace(
@@ -40,7 +58,7 @@ def get_config(arg=None):
                                   encoder_features=(8, 12, 16)),
         optim=dataclasses.replace(cfg.optim, warmup_steps=5, lr=3e-3),
         data=dataclasses.replace(cfg.data, dir="data/runlocal-32", batch_size=2, val_limit=4,
-                                 build_procedural=16),
+                                 build_procedural=16, dir_weights=()),
         train=TrainConfig(steps=40, eval_every=20, checkpoint_every=20, log_every=5))
   elif arg not in (None, ""):
     raise ValueError(f"unknown variant {arg!r}; use 'runlocal' or nothing")

@@ -1,0 +1,321 @@
+"""Issue 14's data and training pieces: coarsened rigs (the granularity signal), the control
+encoding, template splits and balanced sampling, joints outside the shape, unweighted
+vertices, warm starts and runs carried across machines."""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxskel import augment, config, model, targets, train
+from jaxskel.checkpoint import Checkpointer
+from jaxskel.data import dataset
+from jaxskel.errors import JaxskelError
+from jaxskel.io import rig as rig_lib
+from jaxskel.io.rig import Skeleton
+from tests.train_fixtures import RESOLUTION, build_tiny
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CPU = os.path.join(ROOT, "experiments", "configs", "cpu.py")
+
+
+# --------------------------------------------------------------------------- coarsened rigs
+
+
+def hand_skeleton():
+  """root → chest → (arm.L → hand.L → finger.L, arm.R → hand.R → finger.R), chest → neck →
+  head.  Bone diameters: body thick, arms medium, hands/fingers thin; the neck bone is thin
+  but the head below it is thick (a thin bone with a thick part below it)."""
+  names = ("root", "chest", "arm.L", "hand.L", "finger.L", "arm.R", "hand.R", "finger.R",
+           "neck", "head")
+  parents = [-1, 0, 1, 2, 3, 1, 5, 6, 1, 8]
+  joints = np.array([[0, 0, 0], [0, 1, 0], [1, 1, 0], [2, 1, 0], [2.5, 1, 0], [-1, 1, 0],
+                     [-2, 1, 0], [-2.5, 1, 0], [0, 1.5, 0], [0, 2, 0.]])
+  sk = Skeleton(joints, parents, names)
+  per_child = {"chest": 0.5, "arm.L": 0.2, "hand.L": 0.08, "finger.L": 0.03, "arm.R": 0.21,
+               "hand.R": 0.07, "finger.R": 0.031, "neck": 0.05, "head": 0.4}
+  diam = np.array([[per_child[names[c]]] * 4 for _, c in sk.bones])
+  return sk, diam
+
+
+def test_coarsen_removes_thin_subtrees_only_and_pairs_together():
+  sk, diam = hand_skeleton()
+  mirror = augment.mirror_pairs(sk)
+  seen = {}
+  for seed in range(40):
+    got = augment.coarsen(sk, diam, np.random.default_rng(seed), mirror=mirror,
+                          keep_range=(0.2, 0.9))
+    assert got is not None
+    keep, tau = got
+    kept = {sk.names[k] for k in keep}
+    seen[round(tau, 4)] = kept
+    assert "root" in kept and "chest" in kept
+    assert ("neck" in kept) and ("head" in kept)  # thin neck, thick head below: kept
+    for side in ("L", "R"):  # partners go together (their diameters differ slightly)
+      assert (f"hand.{side}" in kept) == (f"hand.{'R' if side == 'L' else 'L'}" in kept)
+    # removed exactly the subtrees whose every bone is no thicker than tau, a bone being as
+    # thin as the thinner of it and its partner's
+    def bone(c):
+      d = float(np.median(diam[list(sk.bones[:, 1]).index(c)]))
+      p = mirror[c]
+      return min(d, float(np.median(diam[list(sk.bones[:, 1]).index(p)]))) if p >= 0 else d
+
+    for j, name in enumerate(sk.names[1:], start=1):
+      thin = max(bone(c) for c in range(sk.num_joints) if _is_below(sk, c, j))
+      ancestors_removed = any(sk.names[a] not in kept for a in _ancestors(sk, j))
+      assert (name not in kept) == (ancestors_removed or thin <= tau + 1e-12), (name, tau)
+  # several granularities are reachable: fingers only, then hands, then arms
+  assert len(seen) >= 3
+  sizes = sorted(len(v) for v in seen.values())
+  assert sizes[0] < sizes[-1]
+
+
+def _ancestors(sk, j):
+  out, p = [], sk.parents[j]
+  while p >= 0:
+    out.append(p)
+    p = sk.parents[p]
+  return out
+
+
+def _is_below(sk, c, j):
+  return c == j or j in _ancestors(sk, c)
+
+
+def test_coarsen_gives_up_on_tiny_or_uniform_rigs():
+  sk = Skeleton(np.array([[0, 0, 0], [0, 1, 0], [0, 2, 0.]]), [-1, 0, 1], ("a", "b", "c"))
+  assert augment.coarsen(sk, np.full((2, 4), 0.1), np.random.default_rng(0)) is None
+
+
+# ------------------------------------------------------------------------ control encoding
+
+
+def test_control_encoding_is_standardised_log_clipped_and_monotone():
+  raw = model.ModelConfig(grid=16)
+  assert float(model.encode_control(0.02, cfg=raw)) == pytest.approx(0.02)
+  cfg = model.ModelConfig(grid=16, control_encoding="log", control_log_mean=-4.0,
+                          control_log_std=0.5, control_clip=3.0)
+  g = jnp.asarray([0.0, 1e-3, np.exp(-4.0), np.exp(-3.5), 0.5, 1.0])
+  z = np.asarray(model.encode_control(g, cfg=cfg))
+  np.testing.assert_allclose(z[2:4], [0.0, 1.0], atol=1e-6)
+  assert z[0] == -3.0 and z[-1] == 3.0 and np.all(np.diff(z) >= 0)
+  with pytest.raises(ValueError):
+    model.ModelConfig(control_encoding="sqrt")
+
+
+def test_network_output_depends_on_the_encoded_control():
+  cfg = model.ModelConfig(grid=16, num_modules=1, stem_features=4, encoder_features=(4, 6, 8),
+                          control_encoding="log", control_log_mean=-4.0, control_log_std=1.0)
+  params, stats = model.init(jax.random.key(0), cfg=cfg)
+  vol = jax.random.normal(jax.random.key(1), (1, 16, 16, 16, 5))
+  out = [model.apply(params, stats, vol, jnp.asarray([g]), train=False, rng=None, cfg=cfg)[0]
+         for g in (0.005, 0.02, 0.02, 0.2)]
+  j = [np.asarray(o[-1][0]) for o in out]
+  assert np.array_equal(j[1], j[2])
+  assert np.abs(j[0] - j[1]).max() > 1e-4 and np.abs(j[3] - j[1]).max() > 1e-4
+
+
+# ------------------------------------------------------------- joints outside the mask
+
+
+def test_snap_to_mask_moves_outside_joints_to_the_nearest_mask_voxel():
+  g = 12
+  idx = np.stack(np.meshgrid(*[np.arange(g)] * 3, indexing="ij"), -1)
+  mask = np.linalg.norm(idx - 5.5, axis=-1) < 3.5
+  joints = np.array([[5.6, 5.4, 5.5], [0.2, 5.0, 5.0], [11.4, 11.0, 0.3], [-3.0, 5.0, 5.0]])
+  out = targets.outside_mask(joints, mask)
+  assert out.tolist() == [False, True, True, True]
+  snapped = targets.snap_to_mask(joints, mask)
+  np.testing.assert_array_equal(snapped[0], joints[0])
+  cells = np.argwhere(mask)
+  for j in (1, 2, 3):
+    clipped = np.clip(np.rint(joints[j]), 0, g - 1)
+    best = np.min(np.linalg.norm(cells - clipped, axis=1))
+    assert mask[tuple(snapped[j].astype(int))]
+    assert np.linalg.norm(snapped[j] - clipped) == pytest.approx(best)
+  with pytest.raises(ValueError):
+    targets.TargetConfig(outside="drop")
+
+
+def test_host_targets_snap_when_asked():
+  g = 16
+  mask = np.zeros((g,) * 3, bool)
+  mask[4:12, 4:12, 4:12] = True
+  ex = {"joints": np.array([[8, 8, 8], [8, 8, 1.0]], np.float32), "joint_valid":
+        np.array([True, True]), "parents": np.array([-1, 0], np.int32), "mask": mask}
+  keep = train._AddTargets(g, targets.TargetConfig(outside="keep"))(ex)
+  snap = train._AddTargets(g, targets.TargetConfig(outside="snap"))(ex)
+  assert keep["joint_target"][8, 8, 1] == pytest.approx(1.0)
+  assert snap["joint_target"][8, 8, 4] == pytest.approx(1.0)
+  assert snap["joint_target"][8, 8, 1] == pytest.approx(np.exp(-4.5), rel=1e-4)  # 3 voxels
+  np.testing.assert_array_equal(ex["joints"][1], [8, 8, 1])  # the example is not modified
+
+
+# ------------------------------------------------------------------- unweighted vertices
+
+
+def test_lbs_keeps_unweighted_vertices_and_normalises_weights():
+  v = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]])
+  w = np.array([[0.0, 0.0], [2.0, 0.0], [0.5, 0.5]])
+  t = np.stack([np.eye(4), np.eye(4)])
+  t[1, :3, 3] = [0, 0, 2.0]
+  out = augment.linear_blend_skinning(v, w, t)
+  np.testing.assert_allclose(out, [[1, 0, 0], [0, 1, 0], [0, 0, 2.0]])
+
+
+# --------------------------------------------------------------- templates and sampling
+
+
+def test_weighted_epoch_follows_the_weights_and_is_seeded():
+  w = np.array([0.5, 0.25, 0.125, 0.125])
+  e = train.weighted_epoch(np.repeat(w, 25) / 25, seed=3)
+  assert len(e) == 100
+  counts = np.bincount(e // 25, minlength=4)
+  np.testing.assert_array_equal(counts, [50, 25, 12, 13]) if counts[2] == 12 else \
+      np.testing.assert_array_equal(counts, [50, 25, 13, 12])
+  np.testing.assert_array_equal(e, train.weighted_epoch(np.repeat(w, 25) / 25, seed=3))
+
+
+class _FakeSource:
+  def __init__(self, rows):
+    self.index = rows
+
+  def __len__(self):
+    return len(self.index)
+
+
+def test_sampling_weights_balance_templates_and_datasets():
+  a = _FakeSource([{"template": "fish"}] * 9 + [{"template": "human"}])
+  b = _FakeSource([{"identity": f"p{i}"} for i in range(5)])
+
+  class Both:
+    sources = [a, b]
+
+  cfg = train.DataConfig(balance_power=1.0, dir_weights=(3.0, 1.0))
+  w = train.sampling_weights(Both, cfg)
+  assert w.sum() == pytest.approx(1.0)
+  assert w[:10].sum() == pytest.approx(0.75) and w[10:].sum() == pytest.approx(0.25)
+  assert w[:9].sum() == pytest.approx(w[9])  # power 1: each template the same share
+  half = train.sampling_weights(a, train.DataConfig(balance_power=0.5))
+  assert half[9] / half[0] == pytest.approx(3.0)
+  assert train.sampling_weights(a, train.DataConfig()) is None
+  with pytest.raises(JaxskelError):
+    train.sampling_weights(Both, train.DataConfig(dir_weights=(1.0,)))
+
+
+def test_folder_split_by_template_and_coarse_records(real_dev, tmp_path):
+  """Demon and Squidle share one skeleton template (real-dev README): one identity, one
+  split.  Built with coarse=1, training characters get coarsened records with fewer joints
+  and a granularity of at least their threshold, and the index carries the template."""
+  src = tmp_path / "src"
+  src.mkdir()
+  for name in ("Demon", "Squidle", "Stag"):
+    for suffix in (".obj", "_rig.txt"):
+      shutil.copy(real_dev / "converted" / f"quaternius_{name}{suffix}", src / f"{name}{suffix}")
+  items = dataset.folder_items(src, split_by="template")
+  ids = {it.name: it.identity for it in items}
+  assert ids["Demon"] == ids["Squidle"] != ids["Stag"]
+  items = [dataclasses_replace(it, meta={**it.meta, "split": "train"}) for it in items]
+  cfg = dataset.BuildConfig(resolution=24, augment=0, coarse=1)
+  dataset.build(items[:1] + items[2:], tmp_path / "ds", cfg=cfg, log=lambda m: None)
+  rows = [__import__("json").loads(l) for l in open(tmp_path / "ds" / "index" / "train.jsonl")]
+  by = {}
+  for r in rows:
+    by.setdefault(r["name"], []).append(r)
+  for name, rs in by.items():
+    orig = [r for r in rs if r["kind"] == "original"][0]
+    coarse = [r for r in rs if r["kind"] == "coarse"]
+    assert coarse, name
+    assert coarse[0]["num_joints"] < orig["num_joints"]
+    assert coarse[0]["granularity"] >= orig["granularity"]
+    assert all(r["template"] == dataset.template_of(
+        rig_lib.read_rig_info(src / f"{name}_rig.txt").skeleton.names) for r in rs)
+  marker = __import__("json").load(open(tmp_path / "ds" / "items" / "Demon.json"))
+  rec = marker["records"][1]
+  assert rec["granularity"] >= rec["params"]["tau"]
+
+
+def dataclasses_replace(obj, **kw):
+  import dataclasses
+
+  return dataclasses.replace(obj, **kw)
+
+
+def test_gltf_items_are_recursive_and_split_by_template(real_dev, tmp_path):
+  for sub, name in (("a", "Demon"), ("b", "Squidle"), ("b", "Cat")):
+    (tmp_path / sub).mkdir(exist_ok=True)
+    os.symlink(real_dev / "originals" / f"{name}.glb", tmp_path / sub / f"{name}.glb")
+  items = {it.name: it for it in dataset.gltf_items(tmp_path)}
+  assert sorted(items) == ["a_Demon", "b_Cat", "b_Squidle"]
+  assert items["a_Demon"].identity == items["b_Squidle"].identity != items["b_Cat"].identity
+  assert items["a_Demon"].meta["path"] == os.path.join("a", "Demon.glb")
+
+
+# ------------------------------------------------ warm start, carried runs, time budget
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+  return build_tiny(tmp_path_factory.mktemp("data") / "tiny")
+
+
+def _overrides(data_dir, **extra):
+  base = {"data.dir": data_dir, "model.grid": RESOLUTION, "model.encoder_features": (4, 6, 8),
+          "model.stem_features": 4, "data.batch_size": 2, "data.num_threads": 1,
+          "train.log_every": 1, "optim.warmup_steps": 0, "optim.schedule": "constant",
+          "data.build_procedural": 0, "train.val_skeletons": 0}
+  base.update(extra)
+  return [f"--cfg.{k}={v!r}" for k, v in base.items()]
+
+
+def _state(workdir, cfg):
+  with Checkpointer(os.path.join(workdir, "checkpoints")) as c:
+    state, _, step = c.restore(train.abstract_state(cfg=cfg))
+  return state, step
+
+
+def test_stop_resume_from_a_carried_folder_and_warm_start(tiny, tmp_path):
+  """(Bit-identical resumption within one workdir is tested in test_train.py.)"""
+  quiet = dict(progress=False, log=lambda m: None)
+  common = {"train.steps": 3, "train.eval_every": 100, "train.checkpoint_every": 100}
+  # A time budget ends the run after its first step, with a checkpoint.
+  cut = config.load_config(f"{CPU}:runlocal", _overrides(
+      tiny, **common, **{"train.stop_after_minutes": 1e-9}))
+  summary = train.fit(cut, str(tmp_path / "a"), **quiet)
+  assert summary["final_step"] == 1
+  first, step = _state(tmp_path / "a", cut)
+  assert step == 1
+  # The checkpoints travel (as a folder committed to a repository) and the run goes on on
+  # "another machine": a fresh workdir that resumes from them.
+  shutil.copytree(tmp_path / "a" / "checkpoints", tmp_path / "carried")
+  on = config.load_config(f"{CPU}:runlocal", _overrides(
+      tiny, **common, **{"train.resume_from": str(tmp_path / "carried")}))
+  summary = train.fit(on, str(tmp_path / "b"), **quiet)
+  assert summary["start_step"] == 1 and summary["final_step"] == 3
+  got, step = _state(tmp_path / "b", on)
+  assert step == 3 and int(got.step) == 3
+  assert any(not np.allclose(np.asarray(x), np.asarray(y)) for x, y in zip(
+      jax.tree_util.tree_leaves(got.params), jax.tree_util.tree_leaves(first.params)))
+  assert sorted(os.listdir(tmp_path / "carried")) == sorted(
+      os.listdir(tmp_path / "a" / "checkpoints"))  # the carried folder is read, not changed
+  # Warm start: a new run from an exported model starts at its parameters.
+  from jaxskel import inference
+
+  exported = tmp_path / "model"
+  inference.export_model(inference.load_model(str(tmp_path / "b")), exported, card={})
+  warm = config.load_config(f"{CPU}:runlocal", _overrides(
+      tiny, **{"train.steps": 1, "optim.lr": 1e-12, "train.eval_every": 100,
+               "train.init_from": str(exported)}))
+  train.fit(warm, str(tmp_path / "w"), **quiet)
+  w, _ = _state(tmp_path / "w", warm)
+  for x, y in zip(jax.tree_util.tree_leaves(w.params), jax.tree_util.tree_leaves(got.params)):
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6)
+  wrong = config.load_config(f"{CPU}:runlocal", _overrides(
+      tiny, **{"train.steps": 1, "model.stem_features": 6, "train.init_from": str(exported)}))
+  with pytest.raises(JaxskelError, match="do not match"):
+    train.fit(wrong, str(tmp_path / "x"), **quiet)
