@@ -199,7 +199,7 @@ def test_gltf_structural_errors(tmp_path):
                                               {"children": [0]}]}, pos + idx),
       "does not exist": ({**doc, "nodes": [{"mesh": 3}]}, pos + idx),
       "version": ({**doc, "asset": {"version": "1.0"}}, pos + idx),
-      "extension EXT_meshopt": ({**doc, "extensionsRequired": ["EXT_meshopt_compression"]},
+      "extension 'EXT_meshopt": ({**doc, "extensionsRequired": ["EXT_meshopt_compression"]},
                                 pos + idx),
       "binary chunk that is missing": (doc, b""),
   }

@@ -119,7 +119,8 @@ def tree_problem(parents: np.ndarray, num_joints: int, names: Sequence[str] | No
   if names is not None and len(names) != num_joints:
     return f"{len(names)} names for {num_joints} joints"
   if names is not None and len(set(names)) != len(names):
-    dup = next(n for n in names if list(names).count(n) > 1)
+    seen = set()
+    dup = next(n for n in names if n in seen or seen.add(n))  # linear: the first repeat
     return f"joint name {dup!r} is used twice"
   bad = np.flatnonzero((parents < -1) | (parents >= num_joints))
   if len(bad):
@@ -345,6 +346,8 @@ def _tree_roots(parents: np.ndarray, alive: np.ndarray) -> np.ndarray:
     while root[k] < 0 and parents[k] >= 0:
       path.append(k)
       k = int(parents[k])
+      if len(path) > n:
+        raise InputError(None, f"invalid skeleton: the hierarchy has a cycle through joint #{k}")
     r = root[k] if root[k] >= 0 else k
     root[k] = r
     root[path] = r
@@ -391,16 +394,24 @@ def clean_forest(joints: np.ndarray, parents: np.ndarray, weighted: np.ndarray, 
       pad = outside_margin * np.linalg.norm(hi - lo)
       helper |= np.any((joints < lo - pad) | (joints > hi + pad), axis=1)
     helper &= ~np.asarray(weighted, bool)
-  changed = drop_helpers
-  while changed:
-    changed = False
-    has_child = np.zeros(len(parents), bool)
-    has_child[parents[alive & (parents >= 0)]] = True
-    leaves = np.flatnonzero(alive & ~has_child & helper)
-    if len(leaves) and len(leaves) < alive.sum():
-      alive[leaves] = False
-      dropped.extend(int(j) for j in leaves)
-      changed = True
+  if drop_helpers:
+    # Peel helper leaves round by round (a helper chain goes as a whole), keeping at least one
+    # joint; each round only looks at the joints whose last child the round before removed, so
+    # a chain of any length costs linear time.
+    n = len(parents)
+    has_parent = parents >= 0
+    child_count = np.bincount(parents[has_parent], minlength=n)
+    n_alive = n
+    frontier = np.flatnonzero((child_count == 0) & helper)
+    while len(frontier) and len(frontier) < n_alive:
+      alive[frontier] = False
+      dropped.extend(int(j) for j in frontier)
+      n_alive -= len(frontier)
+      up = parents[frontier]
+      up = up[up >= 0]
+      np.subtract.at(child_count, up, 1)
+      up = np.unique(up)
+      frontier = up[(child_count[up] == 0) & helper[up] & alive[up]]
   # Trees of the remaining forest.
   roots = [int(r) for r in np.flatnonzero(alive & (parents < 0))]
   tree_of = _tree_roots(parents, alive)
@@ -420,15 +431,23 @@ def clean_forest(joints: np.ndarray, parents: np.ndarray, weighted: np.ndarray, 
   tree_weighted = np.zeros(len(parents), bool)
   tree_weighted[tree_of[w_alive]] = True
   reparented = []
-  for r in roots:
-    if r == main:
-      continue
+  extra = [r for r in roots if r != main]
+  kd = None
+  if len(extra) * len(in_main) > 1 << 22:  # many roots and a big main tree: a k-d tree
+    from scipy.spatial import cKDTree
+
+    kd = cKDTree(joints[in_main])
+  for r in extra:
     if not tree_weighted[r]:  # an unweighted extra tree (kept without drop_helpers): the root
       parents[r] = main
       reparented.append((r, main))
       continue
-    d = np.linalg.norm(joints[in_main] - joints[r], axis=1)
-    p = int(in_main[np.argmin(d)])
+    cand = in_main
+    if kd is not None:  # the candidates at the nearest distance (ties: the lowest index wins)
+      dmin, _ = kd.query(joints[r])
+      cand = in_main[np.sort(kd.query_ball_point(joints[r], dmin * (1 + 1e-9) + 1e-300))]
+    d = np.linalg.norm(joints[cand] - joints[r], axis=1)
+    p = int(cand[np.argmin(d)])
     parents[r] = p
     reparented.append((r, p))
   keep = np.flatnonzero(alive)
