@@ -11,10 +11,13 @@ files) with a message and falls back to the previous one, never loading it half.
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
 import shutil
 import sys
-from typing import Any, Callable
+import warnings
+from typing import Any, Callable, Iterator
 
 import jax
 import numpy as np
@@ -85,6 +88,7 @@ class Checkpointer:
         abstract_state)
     for s in candidates:
       try:
+        verify_store(os.path.join(self.directory, str(s), "state"))
         restored = self.manager.restore(s, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
         state, meta = restored["state"], restored["meta"]
@@ -153,6 +157,65 @@ def save_params(directory: str | os.PathLike, tree: Any) -> None:
   os.replace(tmp, directory)
 
 
+def verify_store(directory: str) -> None:
+  """Reads every value of the OCDBT store in `directory` (when it is one) synchronously, so a
+  truncated or corrupt checkpoint fails here, with a plain exception, instead of inside orbax's
+  parallel restore: there the first failed read closes orbax's event loop while other reads are
+  in flight, and their completions print "RuntimeError: Event loop is closed" tracebacks from
+  tensorstore's threads, after the error, even at exit."""
+  if not os.path.isfile(os.path.join(directory, "manifest.ocdbt")):
+    return
+  import tensorstore as ts
+
+  kv = ts.KvStore.open({"driver": "ocdbt",
+                        "base": "file://" + os.path.abspath(directory)}).result()
+  for key in kv.list().result():
+    kv.read(key).result()
+
+
+@contextlib.contextmanager
+def quiet() -> Iterator[None]:
+  """Within the block orbax (through absl logging) and its Python warnings print nothing on
+  stderr: a model that cannot be loaded is reported by the caller as one line."""
+  logger = logging.getLogger("absl")
+  level = logger.level
+  try:
+    from absl import logging as absl_logging
+    verbosity = absl_logging.get_verbosity()
+  except ImportError:  # pragma: no cover - orbax depends on absl
+    absl_logging = None
+  logger.setLevel(logging.CRITICAL + 1)
+  if absl_logging is not None:
+    absl_logging.set_verbosity(absl_logging.FATAL)
+  try:
+    with warnings.catch_warnings():
+      warnings.simplefilter("ignore")
+      yield
+  finally:
+    logger.setLevel(level)
+    if absl_logging is not None:
+      absl_logging.set_verbosity(verbosity)
+
+
 def load_params(directory: str | os.PathLike, abstract: Any | None = None) -> Any:
-  with ocp.StandardCheckpointer() as ckptr:
-    return ckptr.restore(os.path.abspath(os.fspath(directory)), abstract)
+  """A parameter pytree written by `save_params`; a missing, truncated or foreign folder is a
+  one-line `InputError` naming it (orbax's own log lines are silenced)."""
+  from jaxskel.errors import InputError
+
+  given = os.fspath(directory)
+  directory = os.path.abspath(given)
+  if not os.path.isdir(directory):
+    raise InputError(given, "missing (a model folder keeps its parameters in params/)")
+  for name in ("_METADATA", "manifest.ocdbt"):
+    if not os.path.isfile(os.path.join(directory, name)):
+      raise InputError(given, f"incomplete parameter checkpoint (no {name})")
+  try:
+    verify_store(directory)
+    with quiet(), ocp.StandardCheckpointer() as ckptr:
+      return ckptr.restore(directory, abstract)
+  except MemoryError:
+    raise
+  except Exception as e:  # corrupt, truncated or foreign: orbax/tensorstore raise anything
+    first = str(e).splitlines()[0][:200] if str(e) else ""
+    raise InputError(given, f"unreadable parameters ({type(e).__name__}"
+                     f"{': ' + first if first else ''})") from None

@@ -22,6 +22,32 @@ from jaxskel.io.export import OUTPUT_FORMATS
 
 EXIT_USAGE = 2
 
+IMAGE_FORMATS = (".png", ".jpg", ".jpeg", ".pdf", ".svg")
+MESH_OUTPUT_FORMATS = (".obj", ".off", ".ply", ".stl")
+
+_CURRENT: list[str | None] = [None]  # the file a command is working on (for out-of-memory lines)
+
+
+def _working_on(path: str | None) -> None:
+  _CURRENT[0] = path
+
+
+def _check_out(path: str, formats=None, what: str = "output") -> str:
+  """Refuses a bad output file before any work: an input of the command, a folder, an unknown
+  extension, an unwritable place (`jaxskel.io.atomic.check_output`)."""
+  from jaxskel.io import atomic
+
+  return atomic.check_output(path, formats=formats, what=what)
+
+
+def _distinct_outputs(*paths: str | None) -> None:
+  given = [p for p in paths if p]
+  for i, a in enumerate(given):
+    for b in given[:i]:
+      if os.path.abspath(a) == os.path.abspath(b) or (
+          os.path.exists(a) and os.path.exists(b) and os.path.samefile(a, b)):
+        raise InputError(a, "given as two different outputs of this command")
+
 
 class _Parser(argparse.ArgumentParser):
   """argparse, but usage errors follow the same one-line convention and exit code."""
@@ -41,6 +67,19 @@ def _load_cfg(args):
 
   return LoadConfig(max_faces=args.max_faces, max_vertices=args.max_faces,
                     max_bytes=int(args.max_bytes * 2**20))
+
+
+def _load_mesh(path: str, args):
+  """`jaxskel.io.meshes.load_mesh` with the command's limits, refusing coordinates whose span
+  overflows (1e308 and -1e308 in one mesh) as one line instead of numpy warnings."""
+  from jaxskel.io import meshes
+
+  with np.errstate(over="ignore", invalid="ignore"):
+    mesh = meshes.load_mesh(path, cfg=_load_cfg(args))
+    span = np.ptp(mesh.vertices, axis=0) if len(mesh.vertices) else np.zeros(3)
+  if not np.all(np.isfinite(span)):
+    raise InputError(path, "the vertex coordinates span more than the floating-point range")
+  return mesh
 
 
 def _mesh_stats(vertices: np.ndarray, faces: np.ndarray) -> dict:
@@ -107,7 +146,7 @@ def cmd_info(args) -> int:
   if args.mesh is None:
     raise JaxskelError("info: give a MESH, --model CONFIG or --runtime")
   _overrides(args)
-  mesh = meshes.load_mesh(args.mesh, cfg=_load_cfg(args))
+  mesh = _load_mesh(args.mesh, args)
   stats = _mesh_stats(mesh.vertices, mesh.faces)
   _, transform = meshes.normalize(mesh.vertices)
   stats["normalize"] = {"scale": transform.scale, "translation": transform.translation.tolist()}
@@ -142,6 +181,11 @@ def cmd_convert(args) -> int:
 
   if not (args.mesh_out or args.rig_out):
     raise JaxskelError("convert: give --mesh-out and/or --rig-out")
+  if args.mesh_out:
+    _check_out(args.mesh_out, MESH_OUTPUT_FORMATS, "mesh output")
+  if args.rig_out:
+    _check_out(args.rig_out, (".txt",), "rig output")
+  _distinct_outputs(args.mesh_out, args.rig_out)
   mesh, imported, report = gltf.import_rig(args.input, clean=args.clean, cfg=_load_cfg(args))
   if args.mesh_out:
     meshes.save_mesh(args.mesh_out, mesh)
@@ -174,8 +218,11 @@ def write_skeleton_output(path: str, vertices: np.ndarray, faces: np.ndarray, sk
 def cmd_bind(args) -> int:
   from jaxskel.io import export, meshes
 
-  mesh = meshes.load_mesh(args.mesh, cfg=_load_cfg(args))
+  _check_out(args.output, OUTPUT_FORMATS)
+  mesh = _load_mesh(args.mesh, args)
+  _working_on(args.skeleton)
   skeleton = export.read_skeleton(args.skeleton)
+  _working_on(args.mesh)
   write_skeleton_output(args.output, mesh.vertices, mesh.faces, skeleton, weights=args.weights)
   print(f"{args.mesh} + {args.skeleton} ({skeleton.num_joints} joints) -> {args.output}")
   return 0
@@ -204,8 +251,9 @@ def cmd_features(args) -> int:
   from jaxskel import features, plotting
   from jaxskel.io import meshes
 
-  mesh = meshes.load_mesh(args.mesh, cfg=_load_cfg(args))
+  _check_out(args.output, (".npz",), "feature volume")
   cfg = features.FeatureConfig(resolution=args.resolution)
+  mesh = _load_mesh(args.mesh, args)
   volume = _warn_features(lambda: features.extract(mesh.vertices, mesh.faces, cfg=cfg,
                                                    path=args.mesh))
   features.save_volume(args.output, volume)
@@ -217,6 +265,7 @@ def cmd_features(args) -> int:
 def cmd_show(args) -> int:
   from jaxskel import features, plotting
 
+  _check_out(args.output, IMAGE_FORMATS, "picture")
   volume = features.load_volume(args.volume)
   plotting.plot_cross_sections(volume, axis=args.axis, index=args.slice, out_path=args.output)
   print(f"wrote {args.output}")
@@ -238,7 +287,7 @@ def cmd_predict(args) -> int:
   if model_path is None:
     # No trained model ships yet: report the mesh and its features, say what is missing.
     for path in args.meshes:
-      mesh = meshes.load_mesh(path, cfg=_load_cfg(args))
+      mesh = _load_mesh(path, args)
       stats = _mesh_stats(mesh.vertices, mesh.faces)
       print(f"{path}: {stats['vertices']} vertices, {stats['faces']} faces, "
             f"{stats['components']} components, "
@@ -253,24 +302,51 @@ def cmd_predict(args) -> int:
           file=sys.stderr)
     return 0
   many = len(args.meshes) > 1
-  ext = "." + args.format.lstrip(".")
+  ext = "." + args.format.lstrip(".").lower()
   check = ext if many else os.path.splitext(args.output)[1].lower()
   if check not in OUTPUT_FORMATS:  # before any work
     raise InputError(args.output, f"unsupported output format {check or '(none)'!r}; "
                      f"supported: {', '.join(OUTPUT_FORMATS)}")
+  from jaxskel.io import atomic
+
+  def out_of(path):
+    return os.path.join(args.output, os.path.splitext(os.path.basename(path))[0] + ext)
+
+  def volumes_of(path):
+    return os.path.join(args.output, os.path.splitext(os.path.basename(path))[0] +
+                        "_volumes.npz")
+
+  if many:  # every output checked before any work
+    if os.path.splitext(args.output)[1] and not os.path.isdir(args.output):
+      raise JaxskelError(f"{len(args.meshes)} meshes: -o must be a folder (got {args.output})")
+    atomic.check_output_dir(args.output)
+    outs = [out_of(p) for p in args.meshes]
+    if args.save_volumes:
+      outs += [volumes_of(p) for p in args.meshes]
+    if len(set(map(os.path.abspath, outs))) < len(outs):
+      raise JaxskelError(f"-o {args.output}: two meshes have the same name, so their outputs "
+                         "would overwrite each other")
+    if os.path.isdir(args.output):
+      for o in outs:
+        _check_out(o)
+  else:
+    _check_out(args.output, OUTPUT_FORMATS)
+    if args.save_volumes:
+      _check_out(args.save_volumes, (".npz",), "--save-volumes output")
+    _distinct_outputs(args.output, args.save_volumes)
   t0 = time.perf_counter()
+  _working_on(model_path)
   model = predict_lib.load_model(model_path)
   t_model = time.perf_counter() - t0
   if many:
-    if os.path.splitext(args.output)[1]:
-      raise JaxskelError(f"{len(args.meshes)} meshes: -o must be a folder (got {args.output})")
-    os.makedirs(args.output, exist_ok=True)
+    atomic.make_output_dir(args.output)
   from jaxskel.progress import Progress
 
   bar = Progress(len(args.meshes), "predicting", unit="meshes") if many else None
   for path in args.meshes:
+    _working_on(path)
     t0 = time.perf_counter()
-    mesh = meshes.load_mesh(path, cfg=_load_cfg(args))
+    mesh = _load_mesh(path, args)
     t_load = time.perf_counter() - t0
     cfg = features.FeatureConfig(resolution=model.grid)
     t0 = time.perf_counter()
@@ -278,8 +354,7 @@ def cmd_predict(args) -> int:
                                                      path=path))
     t_features = time.perf_counter() - t0
     result = predict_lib.predict(mesh, model=model, control=args.control, volume=volume)
-    out = (os.path.join(args.output, os.path.splitext(os.path.basename(path))[0] + ext)
-           if many else args.output)
+    out = out_of(path) if many else args.output
     t0 = time.perf_counter()
     write_skeleton_output(out, mesh.vertices, mesh.faces, result.skeleton)
     t_write = time.perf_counter() - t0
@@ -290,8 +365,7 @@ def cmd_predict(args) -> int:
       print("timings: " + ", ".join(f"{k} {v:.2f}s" for k, v in stages.items()),
             file=sys.stderr)
     if args.save_volumes:
-      vol_out = (os.path.join(args.output, os.path.splitext(os.path.basename(path))[0] +
-                              "_volumes.npz") if many else args.save_volumes)
+      vol_out = volumes_of(path) if many else args.save_volumes
       save_prediction_volumes(vol_out, result)
     sk = result.skeleton
     line = (f"{path}: {sk.num_joints} joints (granularity {result.control:g}"
@@ -324,7 +398,9 @@ def cmd_data(args) -> int:
 
 def cmd_data_procedural(args) -> int:
   from jaxskel.data import procedural
+  from jaxskel.io import atomic
 
+  atomic.check_output_dir(args.output)
   files = procedural.generate_many(args.n, args.seed, category=args.category, out_dir=args.output)
   print(f"{len(files) // 3} characters in {args.output}")
   return 0
@@ -332,7 +408,9 @@ def cmd_data_procedural(args) -> int:
 
 def cmd_data_makehuman(args) -> int:
   from jaxskel.data import makehuman
+  from jaxskel.io import atomic
 
+  atomic.check_output_dir(args.output)
   files = makehuman.generate_many(args.n, args.seed, rig=args.rig, out_dir=args.output, log=print)
   print(f"{len(files) // 3} characters in {args.output}")
   return 0
@@ -340,6 +418,9 @@ def cmd_data_makehuman(args) -> int:
 
 def cmd_data_build(args) -> int:
   from jaxskel.data import dataset
+  from jaxskel.io import atomic
+
+  atomic.check_output_dir(args.out, what="dataset folder")
 
   items = []
   if args.source in ("procedural", "makehuman") and not args.dirs:
@@ -381,6 +462,8 @@ def _fractions(text: str) -> tuple[float, float, float]:
 def cmd_data_stats(args) -> int:
   from jaxskel.data import dataset
 
+  if args.png:
+    _check_out(args.png, (".png",), "histogram")
   st = dataset.stats(args.dir)
   print(f"{args.dir} (resolution {st['resolution']})")
   for split, v in st["splits"].items():
@@ -403,6 +486,7 @@ def cmd_data_gallery(args) -> int:
   from jaxskel import render
   from jaxskel.data import procedural
 
+  _check_out(args.output, IMAGE_FORMATS, "picture")
   chars = [procedural.generate(args.seed + i, category=c)
            for i, c in enumerate(procedural.CATEGORIES)]
   if args.makehuman:
@@ -416,10 +500,16 @@ def cmd_data_gallery(args) -> int:
 
 def cmd_data_export(args) -> int:
   from jaxskel.data import dataset
+  from jaxskel.io import atomic
 
+  atomic.check_output_dir(args.output)
+  if os.path.isdir(args.output) and os.path.isdir(args.dir) and os.path.samefile(args.output,
+                                                                                  args.dir):
+    raise InputError(args.output, "is the dataset folder itself; export into another folder")
   files = dataset.export_split(args.dir, args.split, args.output, limit=args.limit,
-                               log=lambda m: print(f"jaxskel: {m}", file=sys.stderr))
-  print(f"{len(files) // 2} {args.split} characters (NAME.obj + NAME_rig.txt) in {args.output}")
+                               log=lambda m: print(f"jaxskel: warning: {m}", file=sys.stderr))
+  count = sum(f.endswith(".obj") for f in files)
+  print(f"{count} {args.split} characters (NAME.obj + NAME_rig.txt) in {args.output}")
   return 0
 
 
@@ -499,16 +589,25 @@ def cmd_evaluate(args) -> int:
   from jaxskel import metrics
   from jaxskel.io import atomic, export, meshes, rig
 
+  _check_out(args.output, (".csv",), "table")
+  if args.save_pred:
+    atomic.check_output_dir(args.save_pred, what="--save-pred folder")
   pairs = evaluation_pairs(args.data, args.limit)
+  atomic.protect(p for _, obj, rig_path in pairs for p in (obj, rig_path))
+  _check_out(args.output, (".csv",), "table")  # again, now that the data files are known
+  if args.save_pred:
+    for name, _, _ in pairs:
+      _check_out(os.path.join(args.save_pred, name + ".json"), what="prediction")
   predict_fn, label = evaluation_predictor(args)
   if args.save_pred:
-    os.makedirs(args.save_pred, exist_ok=True)
+    atomic.make_output_dir(args.save_pred, what="--save-pred folder")
   rows = []
   from jaxskel.progress import Progress
 
   bar = Progress(len(pairs), "evaluating", unit="characters")
   for name, obj, rig_path in pairs:
-    mesh = meshes.load_mesh(obj, cfg=_load_cfg(args))
+    _working_on(obj)
+    mesh = _load_mesh(obj, args)
     ref = rig.read_rig_info(rig_path).skeleton
     pred = predict_fn(name, mesh)
     if args.save_pred:
@@ -545,6 +644,9 @@ def cmd_train(args) -> int:
 
     jax.distributed.initialize()
   cfg = config.load_config(args.config, _overrides(args))
+  from jaxskel.io import atomic
+
+  atomic.check_output_dir(args.workdir, what="workdir")
   summary = train.fit(cfg, args.workdir, log=print)
   print(f"finished at step {summary['final_step']}; best validation loss "
         f"{summary['best_val_loss'] if summary['best_val_loss'] is not None else 'n/a'}; "
@@ -577,8 +679,9 @@ def cmd_render(args) -> int:
   from jaxskel.io import export, gltf, meshes
   from jaxskel.io.rig import Rig
 
+  _check_out(args.output, IMAGE_FORMATS, "picture")
   if args.skeleton:
-    mesh = meshes.load_mesh(args.input, cfg=_load_cfg(args))
+    mesh = _load_mesh(args.input, args)
     rig = Rig(export.read_skeleton(args.skeleton), None)
   else:
     mesh, rig, _ = gltf.import_rig(args.input, clean=False, cfg=_load_cfg(args))
@@ -597,7 +700,15 @@ def cmd_export_model(args) -> int:
   import json
 
   from jaxskel import inference
+  from jaxskel.io import atomic
 
+  atomic.check_output_dir(args.output)
+  out_real = os.path.realpath(args.output)
+  src_real = os.path.realpath(args.checkpoint)
+  if out_real == src_real or src_real.startswith(out_real + os.sep) or out_real.startswith(
+      src_real + os.sep):
+    raise InputError(args.output, f"overlaps the model being exported ({args.checkpoint}); "
+                     "export into another folder")
   model = inference.load_model(args.checkpoint, step=args.step)
   card = {}
   if args.card:
@@ -619,12 +730,26 @@ def cmd_tune(args) -> int:
   path = inference.default_model_path() if args.checkpoint == "default" else args.checkpoint
   if path is None:
     raise JaxskelError("tune: no model ships with this installation; pass --checkpoint DIR")
+  from jaxskel.io import atomic
+  from jaxskel.io import rig as rig_lib
+
+  md = os.path.splitext(args.output)[0] + ".md"
+  try:
+    atomic.protect(p for _, obj, r in rig_lib.rigged_obj_pairs(args.data, args.limit)
+                   for p in (obj, r))
+  except JaxskelError:
+    pass  # reported below, by tune.characters_in
+  _check_out(args.output, (".csv",), "table")
+  _check_out(md, what="table (.md beside the .csv)")
+  _distinct_outputs(args.output, md)
+  _working_on(path)
   model = inference.load_model(path)
   given = {k: getattr(args, k) for k in ("sigmas", "thresholds", "controls", "bandwidths")
            if getattr(args, k) is not None}
   grid = tune.TuneGrid(**given)  # the rest: TuneGrid's defaults
   if args.limit is not None and args.limit < 1:
     raise JaxskelError(f"--limit must be at least 1, got {args.limit}")
+  _working_on(args.data)
   chars = tune.characters_in(args.data, limit=args.limit, load_cfg=_load_cfg(args))
   print(f"tuning on {len(chars)} characters, {grid.size} grid points")
   from jaxskel.progress import Progress
@@ -923,6 +1048,95 @@ def reexec_command(environ=None, orig_argv=None, executable=None, platform=None,
   return (executable or sys.executable), list(orig_argv), cpu_process_env(environ)
 
 
+_INPUT_ARGS = ("mesh", "meshes", "input", "skeleton", "volume", "card", "config", "model",
+               "sweep", "checkpoint", "data", "dir", "pred")
+
+
+def _input_files(args) -> list[str]:
+  """Every file the parsed command reads directly (for `jaxskel.io.atomic.protect`): the
+  positional inputs, config files (FILE[:ARG]) and the model.json of a model folder."""
+  out = []
+  for name in _INPUT_ARGS:
+    value = getattr(args, name, None)
+    for v in value if isinstance(value, (list, tuple)) else [value]:
+      if not isinstance(v, str) or not v:
+        continue
+      if os.path.isdir(v):
+        out.append(os.path.join(v, "model.json"))
+      elif os.path.isfile(v):
+        out.append(v)
+      elif ":" in v:
+        out.append(v.rsplit(":", 1)[0].split("@")[0])
+  return [p for p in out if os.path.isfile(p)]
+
+
+def _primary_input(args) -> str | None:
+  for name in _INPUT_ARGS:
+    value = getattr(args, name, None)
+    if isinstance(value, (list, tuple)):
+      value = value[0] if value else None
+    if isinstance(value, str) and value:
+      return value
+  return None
+
+
+class _Warnings:
+  """Collects Python warnings (numpy's RuntimeWarnings, library UserWarnings) during a command
+  instead of letting Python print them with file names and source lines: each distinct one
+  becomes a single ``jaxskel: warning: ...`` line when the command succeeds (a failing command
+  prints its one error line only)."""
+
+  def __init__(self):
+    self.seen: dict[tuple[str, str], int] = {}
+
+  def __enter__(self):
+    import warnings
+
+    self._ctx = warnings.catch_warnings()  # the filters stay as they are (libraries' own too)
+    self._ctx.__enter__()
+    warnings.showwarning = self._show
+    return self
+
+  def _show(self, message, category, filename, lineno, file=None, line=None):
+    text = " ".join(str(message).split())
+    if issubclass(category, RuntimeWarning) and "encountered" in text:
+      text = f"numerical problem: {text} (extreme or degenerate input values)"
+    elif not (category.__module__ or "").startswith("jaxskel"):
+      text = f"{category.__name__}: {text}"
+    key = (category.__name__, text)
+    self.seen[key] = self.seen.get(key, 0) + 1
+
+  def __exit__(self, *exc):
+    self._ctx.__exit__(*exc)
+    return False
+
+  def print(self, where: str | None) -> None:
+    prefix = f"{where}: " if where else ""
+    for (_, text), n in self.seen.items():
+      print(f"jaxskel: warning: {prefix}{text}" + (f" ({n} times)" if n > 1 else ""),
+            file=sys.stderr)
+
+
+def _quiet_absl() -> None:
+  """absl (orbax's logging) prints nothing below ERROR on stderr."""
+  import logging
+
+  logging.getLogger("absl").setLevel(logging.ERROR)
+  try:
+    from absl import logging as absl_logging
+
+    absl_logging.set_verbosity(absl_logging.ERROR)
+    absl_logging.set_stderrthreshold("error")
+  except ImportError:
+    pass
+
+
+def _out_of_memory(e: BaseException) -> bool:
+  return isinstance(e, MemoryError) or (
+      type(e).__name__ in ("XlaRuntimeError", "JaxRuntimeError") and "RESOURCE_EXHAUSTED" in
+      str(e))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
   if argv is None:  # the `jaxskel` program itself (not a call from Python): tune malloc first
     cmd = reexec_command()
@@ -931,19 +1145,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         os.execve(*cmd)
       except OSError:
         pass  # run with the system settings
+  from jaxskel.io import atomic
+
   parser = build_parser()
+  args = None
+  caught = _Warnings()
+  _working_on(None)
   try:
     args, unknown = parser.parse_known_args(argv)
     if unknown and not getattr(args, "allow_unknown", False):
       parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     args.unknown = unknown
+    _quiet_absl()
     if getattr(args, "host_devices", None):
       set_host_devices(args.host_devices)  # before jax creates its CPU client
     if args.command not in ("info", "convert", "bind"):
       from jaxskel.runtime import configure_cpu
       configure_cpu()  # before jax starts its CPU client
       enable_compilation_cache()
-    return int(args.run(args) or 0)
+    with caught, atomic.protected_inputs(_input_files(args)):
+      rc = int(args.run(args) or 0)
+    caught.print(_CURRENT[0] or _primary_input(args))
+    return rc
   except SystemExit as e:
     return int(e.code or 0) if not isinstance(e.code, str) else _fail(e.code)
   except JaxskelError as e:
@@ -951,15 +1174,20 @@ def main(argv: Sequence[str] | None = None) -> int:
   except KeyboardInterrupt:
     print("jaxskel: interrupted", file=sys.stderr)
     return 130
-  except MemoryError:
-    return _fail("out of memory (try a lower --resolution or a smaller mesh)")
   except Exception as e:  # the last line of defence: no traceback unless asked for
+    # (MemoryError is an Exception too)
+    if _out_of_memory(e):
+      where = _CURRENT[0] or (_primary_input(args) if args is not None else None)
+      return _fail(f"{where + ': ' if where else ''}out of memory (try a lower --resolution, "
+                   "a smaller mesh or a smaller --max-faces)")
     if os.environ.get("JAXSKEL_DEBUG"):
       raise
     first = str(e).splitlines()[0] if str(e) else ""
     print(f"jaxskel: internal error: {type(e).__name__}: {first} "
           "(set JAXSKEL_DEBUG=1 for the traceback; please report it)", file=sys.stderr)
     return 1
+  finally:
+    _working_on(None)
 
 
 def entry() -> None:

@@ -55,9 +55,50 @@ def load_config(spec: str, overrides: Iterable[str] = ()) -> Any:
     raise ConfigError(f"{path}: defines no get_config(arg)")
   try:
     cfg = module.get_config(arg)
-  except (ValueError, KeyError) as e:
+  except JaxskelError as e:
     raise ConfigError(f"{path}: get_config({arg!r}) failed: {e}") from None
+  except Exception as e:  # e.g. TypeError: a dataclass given an unknown field
+    raise ConfigError(f"{path}: get_config({arg!r}) failed: {type(e).__name__}: "
+                      f"{str(e).splitlines()[0] if str(e) else ''}") from None
+  if not dataclasses.is_dataclass(cfg) or isinstance(cfg, type):
+    raise ConfigError(f"{path}: get_config({arg!r}) returned {type(cfg).__name__}, not a "
+                      "config dataclass")
+  cfg = check_types(cfg, where=path)
   return apply_overrides(cfg, overrides)
+
+
+def check_types(cfg: Any, *, where: str = "config", _prefix: str = "") -> Any:
+  """`cfg` with every leaf field checked (and converted, e.g. int → float) against its declared
+  type, as overrides are: a config file that sets ``batch_size="four"`` is a one-line
+  `ConfigError` naming the file and the field, not a crash deep in training."""
+  hints = typing.get_type_hints(type(cfg))
+  changes = {}
+  for f in dataclasses.fields(cfg):
+    value = getattr(cfg, f.name)
+    hint = hints.get(f.name, Any)
+    key = _prefix + f.name
+    if dataclasses.is_dataclass(hint) and isinstance(hint, type):
+      if not isinstance(value, hint):
+        raise ConfigError(f"{where}: field {key!r} is {type(value).__name__}, expected a "
+                          f"{hint.__name__}")
+      new = check_types(value, where=where, _prefix=key + ".")
+      if new is not value:
+        changes[f.name] = new
+      continue
+    else:
+      try:
+        new = _coerce(value, hint, key)
+      except ConfigError:
+        raise ConfigError(f"{where}: field {key!r} = {value!r}: expected "
+                          f"{_type_name(hint)}") from None
+    if new is not value and (type(new) is not type(value) or new != value):
+      changes[f.name] = new
+  if not changes:
+    return cfg
+  try:
+    return dataclasses.replace(cfg, **changes)
+  except (TypeError, ValueError) as e:
+    raise ConfigError(f"{where}: {e}") from None
 
 
 def load_sweep(spec: str) -> tuple[str, str | None, list[dict]]:
@@ -104,7 +145,10 @@ def to_dict(cfg: Any) -> dict:
 
 
 def from_dict(cls, data: dict):
-  """Rebuilds a dataclass tree from `to_dict` output (tuples restored from lists)."""
+  """Rebuilds a dataclass tree from `to_dict` output (tuples restored from lists).  Values are
+  checked against the field types (`ConfigError`); unknown keys are ignored."""
+  if not isinstance(data, dict):
+    raise ConfigError(f"{cls.__name__}: expected a JSON object, got {type(data).__name__}")
   hints = typing.get_type_hints(cls)
   kwargs = {}
   for f in dataclasses.fields(cls):
@@ -114,9 +158,16 @@ def from_dict(cls, data: dict):
     if dataclasses.is_dataclass(hint):
       value = from_dict(hint, value)
     else:
-      value = _coerce(value, hint, f.name)
+      try:
+        value = _coerce(value, hint, f.name)
+      except ConfigError:
+        raise ConfigError(f"{cls.__name__}.{f.name} = {value!r}: expected "
+                          f"{_type_name(hint)}") from None
     kwargs[f.name] = value
-  return cls(**kwargs)
+  try:
+    return cls(**kwargs)
+  except (TypeError, ValueError) as e:  # the dataclass's own checks
+    raise ConfigError(f"{cls.__name__}: {e}") from None
 
 
 def _parse_value(text: str) -> Any:
@@ -226,7 +277,7 @@ def _replace(node: Any, key: str, value: Any, full: str) -> Any:
   hint = typing.get_type_hints(type(node))[head]
   try:
     return dataclasses.replace(node, **{head: _coerce(value, hint, full)})
-  except ValueError as e:  # a dataclass's own __post_init__ check
+  except (ValueError, TypeError) as e:  # a dataclass's own __post_init__ check
     raise ConfigError(f"--cfg.{full}={value!r}: {e}") from None
 
 

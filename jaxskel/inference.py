@@ -27,6 +27,11 @@ from jaxskel.io.rig import Skeleton
 DEFAULT_CONTROL = 0.02
 
 
+class PredictionWarning(UserWarning):
+  """A prediction that worked but is probably not what the user wanted (e.g. an empty joint
+  map); the CLI prints it as ``jaxskel: warning: ...``."""
+
+
 @dataclasses.dataclass(frozen=True)
 class PredictConfig:
   """control: default granularity (the paper: 0.02).  use_symmetry: average the maps across a
@@ -93,27 +98,48 @@ def load_model(path: str | os.PathLike, *, step: int | None = None) -> LoadedMod
   from jaxskel import checkpoint, config, train
 
   path = os.fspath(path)
-  if os.path.exists(os.path.join(path, "model.json")):
+  if os.path.lexists(os.path.join(path, "model.json")):
     return load_exported(path)
+  if not os.path.isdir(path):
+    raise InputError(path, "no such model folder (expected a training workdir, its checkpoints "
+                     "folder or an exported model folder)")
   ck = os.path.join(path, "checkpoints") if os.path.isdir(os.path.join(path, "checkpoints")) \
       else path
-  if not os.path.isdir(ck):
+  if not any(n.isdigit() for n in os.listdir(ck)):
     raise InputError(path, "no checkpoints here (expected a training workdir or an exported "
                      "model folder)")
-  with checkpoint.Checkpointer(ck) as c:
+  problems = []
+  with checkpoint.quiet(), checkpoint.Checkpointer(ck, log=problems.append) as c:
     s = step if step is not None else (c.best_step() or c.latest_step())
     if s is None:
       raise InputError(path, "no complete checkpoint")
+    if s not in c.steps():
+      raise InputError(path, f"no checkpoint {s} (steps: {', '.join(map(str, c.steps()))})")
     meta = c.restore_meta(s)
-    if not meta or "config" not in meta:
-      raise InputError(path, f"checkpoint {s} has no config")
-    cfg = config.from_dict(train.ExperimentConfig, meta["config"])
+    if not meta or not isinstance(meta.get("config"), dict):
+      raise InputError(path, f"checkpoint {s} has no readable config")
+    cfg = _config_of(path, f"checkpoint {s}", lambda: config.from_dict(
+        train.ExperimentConfig, meta["config"]))
     restored = c.restore(train.abstract_state(cfg=cfg), step=s)
   if restored is None:
-    raise InputError(path, f"checkpoint {s} cannot be loaded")
+    why = problems[-1].split("cannot load it", 1)[-1].strip(" ()") if problems else ""
+    raise InputError(path, f"checkpoint {s} cannot be loaded{': ' + why if why else ''}")
   state = restored[0]
   return LoadedModel(state.params, state.batch_stats, cfg.model, tuple(cfg.data.channels),
                      f"{ck}@{s}")
+
+
+def _config_of(path: str, what: str, make):
+  """`make()` (a config from a model's JSON), every problem an `InputError` naming `path`."""
+  from jaxskel.errors import JaxskelError as _E
+
+  try:
+    return make()
+  except _E as e:
+    raise InputError(path, f"{what}: bad model config: {e}") from None
+  except (TypeError, ValueError, KeyError, AttributeError) as e:
+    raise InputError(path, f"{what}: bad model config: {type(e).__name__}: "
+                     f"{str(e).splitlines()[0] if str(e) else ''}") from None
 
 
 def export_model(model: LoadedModel, out_dir: str | os.PathLike, *, card: dict) -> None:
@@ -137,17 +163,73 @@ def load_exported(path: str) -> LoadedModel:
 
   from jaxskel import checkpoint, config
 
-  meta = json.load(open(os.path.join(path, "model.json")))
-  if meta.get("format") != "jaxskel-model/1":
-    raise InputError(path, "not a jaxskel model folder")
-  mcfg = config.from_dict(model_lib.ModelConfig, meta["model"])
+  from jaxskel.features import CHANNELS
+
+  mj = os.path.join(path, "model.json")
+  if not os.path.isfile(mj):
+    raise InputError(mj, "not a file")
+  if os.path.getsize(mj) > MAX_MODEL_JSON_BYTES:
+    raise InputError(mj, f"{os.path.getsize(mj):,} bytes, more than a model.json can be "
+                     f"({MAX_MODEL_JSON_BYTES:,})")
+  try:
+    with open(mj, "rb") as f:
+      meta = json.loads(f.read().decode("utf-8"))
+  except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:
+    raise InputError(mj, f"not a readable JSON model description "
+                     f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
+                     ) from None
+  if not isinstance(meta, dict) or meta.get("format") != "jaxskel-model/1":
+    raise InputError(mj, "not a jaxskel model description (no \"format\": "
+                     "\"jaxskel-model/1\")")
+  for key, kind, word in (("model", dict, "object"), ("channels", list, "array")):
+    if not isinstance(meta.get(key), kind):
+      raise InputError(mj, f"{key!r} is missing or not a JSON {word}")
+  if not isinstance(meta.get("card", {}), (dict, type(None))):
+    raise InputError(mj, "'card' is not a JSON object")
+  mcfg = _config_of(mj, "'model'", lambda: config.from_dict(model_lib.ModelConfig,
+                                                            meta["model"]))
+  channels = meta["channels"]
+  if (not channels or len(channels) > len(CHANNELS) or any(
+      not isinstance(c, int) or isinstance(c, bool) or not 0 <= c < len(CHANNELS)
+      for c in channels) or len(set(channels)) != len(channels)):
+    raise InputError(mj, f"'channels' {channels!r}: expected distinct indices into "
+                     f"{', '.join(CHANNELS)} (0..{len(CHANNELS) - 1})")
+  if mcfg.in_channels != len(channels):
+    raise InputError(mj, f"the model takes {mcfg.in_channels} input channels, 'channels' "
+                     f"lists {len(channels)}")
   # Restored from the checkpoint's own metadata (numpy leaves): tracing `init` for the
-  # abstract tree would cost 2-4 s of every `jaxskel predict` on a small CPU.
+  # abstract tree would cost 2-4 s of every `jaxskel predict` on a small CPU; the shapes are
+  # checked when the network first runs (`encode`).
   tree = checkpoint.load_params(os.path.join(path, "params"))
   if not isinstance(tree, dict) or set(tree) != {"params", "batch_stats"}:
     raise InputError(path, "params/ is not a jaxskel parameter tree")
-  return LoadedModel(tree["params"], tree["batch_stats"], mcfg, tuple(meta["channels"]), path,
+  bad = [leaf for leaf in jax.tree_util.tree_leaves(tree)
+         if not hasattr(leaf, "dtype") or not np.issubdtype(leaf.dtype, np.floating)
+         or not np.all(np.isfinite(np.asarray(leaf)))]
+  if bad:
+    raise InputError(path, "params/ holds non-float, NaN or infinite values")
+  return LoadedModel(tree["params"], tree["batch_stats"], mcfg, tuple(channels), path,
                      dict(meta.get("card") or {}))
+
+
+MAX_MODEL_JSON_BYTES = 16 * 2**20
+
+
+def _checked_call(model: LoadedModel, fn, *args):
+  """Runs the network; parameters that do not fit the model's config (a hand-edited or
+  mismatched model folder) are an `InputError` naming the model, not a flax traceback."""
+  import flax
+
+  try:
+    return fn(*args)
+  except flax.errors.FlaxError as e:
+    raise InputError(model.source, "its parameters do not match its config: "
+                     f"{str(e).split(' (https://')[0].splitlines()[0]}") from None
+  except (TypeError, ValueError) as e:
+    if "shape" not in str(e) and "dimension" not in str(e):
+      raise
+    raise InputError(model.source, "its parameters do not match its config: "
+                     f"{str(e).splitlines()[0][:300]}") from None
 
 
 @functools.lru_cache(maxsize=8)
@@ -171,7 +253,8 @@ def encode(model: LoadedModel, volume) -> Any:
   first module's encoder), computed once per mesh; `probability_maps(..., encoded=)` reuses
   them for any granularity."""
   x = np.moveaxis(volume.channels[list(model.channels)], 0, -1)[None].astype(np.float32)
-  return _encode_fn(model.cfg)(model.params, model.batch_stats, jnp.asarray(x))
+  return _checked_call(model, _encode_fn(model.cfg), model.params, model.batch_stats,
+                       jnp.asarray(x))
 
 
 def probability_maps(model: LoadedModel, volume, control: float, *, encoded: Any = None
@@ -180,8 +263,8 @@ def probability_maps(model: LoadedModel, volume, control: float, *, encoded: Any
   (no symmetry averaging).  `encoded` (from `encode`) skips the granularity-independent part."""
   if encoded is None:
     encoded = encode(model, volume)
-  jp, bp = _decode_fn(model.cfg)(model.params, model.batch_stats, encoded,
-                                 jnp.asarray([control], jnp.float32))
+  jp, bp = _checked_call(model, _decode_fn(model.cfg), model.params, model.batch_stats, encoded,
+                         jnp.asarray([control], jnp.float32))
   return np.asarray(jp), np.asarray(bp)
 
 
@@ -213,7 +296,8 @@ def skeleton_from_maps(joint_prob: np.ndarray, bone_prob: np.ndarray, volume, *,
   pos, score = np.asarray(pos)[np.asarray(valid)], np.asarray(score)[np.asarray(valid)]
   if len(pos) == 0:
     warnings.warn("no voxel of the joint map exceeds the NMS threshold "
-                  f"{cfg.nms.threshold}: returning a one-joint skeleton at the centroid")
+                  f"{cfg.nms.threshold}: returning a one-joint skeleton at the centroid",
+                  PredictionWarning, stacklevel=2)
     return Skeleton(centroid_input[None], [-1], ("root",), np.zeros(1))
   joints_vox = pos.astype(np.float64)
   mirror = pair_mirrored(joints_vox, plane_vox, cfg.mirror_tolerance)

@@ -568,14 +568,27 @@ def fit(cfg: ExperimentConfig, workdir: str, *, log: Callable[[str], None] | Non
   from jaxskel.checkpoint import Checkpointer
 
   log = log or (lambda m: print(m, file=sys.stderr))
-  os.makedirs(workdir, exist_ok=True)
+  # Everything that can be refused is checked before anything is created in the workdir (no
+  # checkpoints folder, no TensorBoard files for a run that cannot start).
+  if cfg.data.batch_size < 1:
+    raise JaxskelError(f"data.batch_size {cfg.data.batch_size} must be at least 1")
   if cfg.data.batch_size % jax.process_count():
     raise JaxskelError(f"batch_size {cfg.data.batch_size} is not divisible by "
                        f"{jax.process_count()} processes")
-  mesh = data_mesh()
   if cfg.data.batch_size % jax.device_count():
     raise JaxskelError(f"batch_size {cfg.data.batch_size} is not divisible by "
                        f"{jax.device_count()} devices")
+  check_data(cfg)
+  if os.path.exists(workdir) and not os.path.isdir(workdir):
+    raise JaxskelError(f"--workdir {workdir}: exists and is not a folder")
+  has_checkpoints = os.path.isdir(os.path.join(workdir, "checkpoints")) and any(
+      n.isdigit() for n in os.listdir(os.path.join(workdir, "checkpoints")))
+  if cfg.train.resume_from and not has_checkpoints and not os.path.isdir(cfg.train.resume_from):
+    raise JaxskelError(f"train.resume_from {cfg.train.resume_from!r}: no such folder")
+  if cfg.train.init_from and not has_checkpoints and not cfg.train.resume_from:
+    load_warm_start(cfg.train.init_from)  # a broken model folder: one line, nothing created
+  os.makedirs(workdir, exist_ok=True)
+  mesh = data_mesh()
   ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), keep=cfg.train.keep, log=log)
   cfg_dict = config_lib.to_dict(cfg)
   restored = ckpt.restore(abstract_state(cfg=cfg))
@@ -656,6 +669,33 @@ def fit(cfg: ExperimentConfig, workdir: str, *, log: Callable[[str], None] | Non
     ckpt.close()
   summary.update(final_step=step, best_val_loss=best, state=state)
   return summary
+
+
+def check_data(cfg: ExperimentConfig) -> None:
+  """Refuses (one line) a run whose training or validation data is missing or unusable, before
+  `fit` creates anything: the datasets of ``data.dir`` exist (or are built first, with
+  ``data.build_procedural``), have the model's grid, and the training split holds a batch."""
+  source = split_source(cfg, cfg.data.train_split)
+  if len(source) < cfg.data.batch_size:
+    raise JaxskelError(f"{cfg.data.dir}: {len(source)} training records, fewer than one batch "
+                       f"of {cfg.data.batch_size}")
+  if cfg.data.val_split not in ("", "none"):
+    split_source(cfg, cfg.data.val_split)
+
+
+def load_warm_start(path: str):
+  """The model folder of ``train.init_from`` (``"default"``: the shipped model), loaded; every
+  problem a one-line error naming the setting."""
+  from jaxskel import inference
+
+  if path == "default":
+    path = inference.default_model_path() or ""
+    if not path:
+      raise JaxskelError("train.init_from='default': no model ships with this installation")
+  try:
+    return inference.load_model(path)
+  except JaxskelError as e:
+    raise JaxskelError(f"train.init_from: {e}") from None
 
 
 def warm_start(state: TrainState, path: str, *, log: Callable[[str], None]) -> TrainState:

@@ -30,6 +30,7 @@ import io
 import json
 import multiprocessing
 import os
+import re
 import sys
 import time
 import traceback
@@ -96,6 +97,7 @@ def _folder_item(obj: Path, source: str) -> Item | None:
       meta = {}
   name = obj.stem
   load = functools.partial(_load_obj_rig, str(obj), str(rig_path))
+  meta = {**meta, "root": str(obj.parent.resolve()), "path": obj.name}
 
   identity = str(meta.get("identity") or (f"makehuman_body_{meta['seed']}" if meta.get(
       "source") == "makehuman" and "seed" in meta else name))
@@ -219,7 +221,8 @@ def gltf_items(directory: str | os.PathLike) -> list[Item]:
     except JaxskelError:
       template = name
     out.append(Item(name, f"template_{template}", "gltf", "gltf", load,
-                    {"path": str(rel.with_suffix(p.suffix)), "template": template}))
+                    {"root": str(d.resolve()), "path": str(rel.with_suffix(p.suffix)),
+                     "template": template}))
   return out
 
 
@@ -232,7 +235,8 @@ def procedural_items(n: int, seed: int, category: str | None = None) -> list[Ite
     load = functools.partial(_load_procedural, s, category)
 
     out.append(Item(f"procedural_{s}", f"procedural_{s}", category or "procedural",
-                    "procedural", load, {"seed": s}))
+                    "procedural", load, {"seed": s,
+                                         "generator_version": procedural.GENERATOR_VERSION}))
   return out
 
 
@@ -311,9 +315,45 @@ def encode_record(volume, skeleton, *, mirror: np.ndarray, granularity_value: fl
   return buf.getvalue()
 
 
-def decode_record(data: bytes) -> dict[str, np.ndarray]:
-  with np.load(io.BytesIO(data), allow_pickle=False) as z:
-    return {k: z[k] for k in z.files}
+RECORD_KEYS = ("channels", "mask", "joints", "parents", "mirror", "granularity", "origin",
+               "voxel_size", "scale", "translation")
+MAX_RECORD_ARRAY_BYTES = 2 * 5 * 256 ** 3  # float16 channels at the largest grid (256³)
+MAX_RECORD_BYTES = 2 * MAX_RECORD_ARRAY_BYTES
+
+
+def decode_record(data: bytes, *, where: str | None = None) -> dict[str, np.ndarray]:
+  """A record's arrays (see `encode_record`).  The ``.npz`` is checked before it is inflated
+  (`jaxskel.features.volume.read_npz`: member sizes and ``.npy`` headers against limits), so a
+  corrupt or hostile record is a one-line `InputError` naming `where`, never a zip bomb."""
+  from jaxskel.features.volume import read_npz
+
+  where = where or "dataset record"
+  if not isinstance(data, (bytes, bytearray, memoryview)):
+    raise InputError(where, f"record is {type(data).__name__}, not bytes")
+  rec = read_npz(io.BytesIO(data), path=where, max_array_bytes=MAX_RECORD_ARRAY_BYTES,
+                 max_total_bytes=MAX_RECORD_BYTES, keys=RECORD_KEYS, what="record (.npz)")
+  missing = [k for k in ("channels", "mask", "joints", "parents", "mirror", "granularity")
+             if k not in rec]
+  if missing:
+    raise InputError(where, f"record lacks {', '.join(missing)}")
+  ch, j = rec["channels"], rec["joints"]
+  if ch.ndim != 4 or ch.shape[0] != 5 or len(set(ch.shape[1:])) != 1 or ch.dtype.kind != "f":
+    raise InputError(where, f"record channels have shape {ch.shape} ({ch.dtype}), expected "
+                     "(5, N, N, N) floats")
+  if rec["mask"].shape != ch.shape[1:]:
+    raise InputError(where, f"record mask has shape {rec['mask'].shape}, the channels "
+                     f"{ch.shape[1:]}")
+  if j.ndim != 2 or j.shape[1] != 3 or j.dtype.kind != "f" or not np.all(np.isfinite(j)):
+    raise InputError(where, f"record joints have shape {j.shape} ({j.dtype}) or are not finite")
+  n = len(j)
+  for k in ("parents", "mirror"):
+    a = rec[k]
+    if a.shape != (n,) or a.dtype.kind not in "iu" or (n and (a.min() < -1 or a.max() >= n)):
+      raise InputError(where, f"record {k} has shape {a.shape} or indices outside the "
+                       f"{n} joints")
+  if rec["granularity"].size != 1 or not np.all(np.isfinite(rec["granularity"])):
+    raise InputError(where, "record granularity is not one finite number")
+  return rec
 
 
 def process_item(item: Item, *, cfg: BuildConfig, out_dir: str, split: str) -> dict:
@@ -539,8 +579,11 @@ def read_manifest(directory: str | os.PathLike) -> dict:
   if not os.path.exists(path):
     raise InputError(directory, "not a jaxskel dataset (no manifest.json; build one with "
                      "`jaxskel data build`)")
-  manifest = json.loads(Path(path).read_text())
-  if manifest.get("format") != FORMAT:
+  try:
+    manifest = json.loads(Path(path).read_text())
+  except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:
+    raise InputError(path, f"unreadable dataset manifest ({type(e).__name__})") from None
+  if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
     raise InputError(path, f"unknown dataset format {manifest.get('format')!r}")
   return manifest
 
@@ -558,22 +601,43 @@ class SkeletonSource:
 
     self.directory = os.fspath(directory)
     self.manifest = read_manifest(directory)
-    if split not in self.manifest["splits"]:
+    splits = self.manifest.get("splits")
+    if not isinstance(splits, dict) or split not in splits:
       raise InputError(directory, f"no split {split!r}")
-    files = [os.path.join(self.directory, "shards", f)
-             for f in self.manifest["splits"][split]["shards"]]
+    try:
+      names = [str(f) for f in splits[split]["shards"]]
+      self.resolution = int(self.manifest["resolution"])
+    except (KeyError, TypeError, ValueError) as e:
+      raise InputError(os.path.join(self.directory, "manifest.json"),
+                       f"malformed split {split!r} ({type(e).__name__}: {e})") from None
+    files = []
+    for f in names:
+      full = os.path.join(self.directory, "shards", f)
+      if os.path.basename(f) != f or not os.path.isfile(full):
+        raise InputError(full, f"shard of split {split!r} missing (rebuild with `jaxskel "
+                         "data build`)")
+      files.append(full)
     self.split = split
     self.max_joints = max_joints
-    self.resolution = int(self.manifest["resolution"])
-    self._source = grain.sources.ArrayRecordDataSource(files) if files else None
-    with open(os.path.join(self.directory, "index", f"{split}.jsonl")) as f:
-      self.index = [json.loads(line) for line in f]
+    index = os.path.join(self.directory, "index", f"{split}.jsonl")
+    try:
+      with open(index) as f:
+        self.index = [json.loads(line) for line in f if line.strip()]
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+      raise InputError(index, f"unreadable split index ({type(e).__name__})") from None
+    try:
+      self._source = grain.sources.ArrayRecordDataSource(files) if files else None
+    except Exception as e:  # a corrupt shard: array_record raises RuntimeError and others
+      raise InputError(os.path.join(self.directory, "shards"), f"unreadable shards of split "
+                       f"{split!r} ({type(e).__name__}: {str(e).splitlines()[0][:160]})"
+                       ) from None
 
   def __len__(self) -> int:
     return 0 if self._source is None else len(self._source)
 
   def __getitem__(self, i: int) -> dict[str, np.ndarray]:
-    rec = decode_record(self._source[int(i)])
+    rec = decode_record(self._source[int(i)],
+                        where=f"{self.directory} ({self.split} record {int(i)})")
     return pad_record(rec, self.max_joints)
 
   def __repr__(self):
@@ -725,24 +789,51 @@ def _export_copy(marker: dict, out_dir: str, log: Callable[[str], None]) -> list
 
   name, meta = marker["name"], marker.get("meta") or {}
   path = meta.get("path")
-  if not path:
+  if not path or not isinstance(path, str):
     log(f"{name}: source {marker.get('source')!r} records no file path; skipped (export "
         "regenerates procedural and MakeHuman characters only)")
     return []
-  if not os.path.exists(path):
+  root = meta.get("root")
+  if "\0" in path or (isinstance(root, str) and "\0" in root):
+    log(f"{name}: recorded path {path!r} is not a file name; skipped")
+    return []
+  if root is None and os.path.isabs(path):
+    # Datasets built before sources recorded their folder keep absolute paths: the file's
+    # own folder is its root (the rig beside it must not lead elsewhere).
+    root = os.path.dirname(path)
+    path = os.path.basename(path)
+  if not isinstance(root, str) or not os.path.isabs(root):
+    log(f"{name}: records no source folder for {path!r}; skipped (rebuild the dataset to "
+        "export it)")
+    return []
+  if os.path.isabs(path):
+    log(f"{name}: recorded path {path!r} is not relative to its source folder; skipped")
+    return []
+  # The recorded file (after every symbolic link) must stay inside the folder the dataset was
+  # built from: a marker cannot make export read, or copy out, anything else.
+  real_root = os.path.realpath(root)
+  inside = lambda p: os.path.commonpath([p, real_root]) == real_root
+  path = os.path.realpath(os.path.join(real_root, path))
+  if not inside(path):
+    log(f"{name}: recorded path {meta.get('path')!r} leaves its source folder; skipped")
+    return []
+  if not os.path.isfile(path):
     log(f"{name}: recorded file {path} does not exist; skipped")
     return []
   obj_out = os.path.join(out_dir, f"{name}.obj")
   rig_out = os.path.join(out_dir, f"{name}_rig.txt")
   ext = os.path.splitext(path)[1].lower()
   if ext == ".obj":
-    rig_path = meta.get("rig_path") or os.path.join(os.path.dirname(path),
-                                                    Path(path).stem + "_rig.txt")
-    if not os.path.exists(rig_path):
+    rig_path = os.path.realpath(os.path.join(os.path.dirname(path),
+                                             Path(path).stem + "_rig.txt"))
+    if not inside(rig_path):
+      log(f"{name}: rig file of {path} leaves its source folder; skipped")
+      return []
+    if not os.path.isfile(rig_path):
       log(f"{name}: no rig file {rig_path}; skipped")
       return []
     for src, dst in ((rig_path, rig_out), (path, obj_out)):
-      with atomic.atomic_path(dst) as tmp:
+      with atomic.atomic_path(dst, inputs=(path, rig_path)) as tmp:
         shutil.copyfile(src, tmp)
   elif ext in (".glb", ".gltf"):
     mesh, rig = _load_gltf(path)
@@ -754,6 +845,9 @@ def _export_copy(marker: dict, out_dir: str, log: Callable[[str], None]) -> list
   return [obj_out, rig_out]
 
 
+_SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]{0,200}")
+
+
 def export_split(directory: str | os.PathLike, split: str, out_dir: str | os.PathLike, *,
                  limit: int | None = None, log: Callable[[str], None] | None = None
                  ) -> list[str]:
@@ -763,7 +857,8 @@ def export_split(directory: str | os.PathLike, split: str, out_dir: str | os.Pat
   characters are regenerated from the seed (and rig) in their ``items/NAME.json`` marker;
   folder-sourced ones are copied from the path their marker records, or skipped with a message.
   `limit`: the first N characters by name.  Each file is written atomically (the rig first, so
-  an OBJ never lacks its rig).  Returns the written paths, two per exported character."""
+  an OBJ never lacks its rig), with ``NAME.json`` (category, source, template).  Returns the
+  written paths."""
   from jaxskel.io import meshes, rig as rig_lib
 
   directory, out_dir = os.fspath(directory), os.fspath(out_dir)
@@ -777,20 +872,36 @@ def export_split(directory: str | os.PathLike, split: str, out_dir: str | os.Pat
   if not os.path.exists(index):
     raise InputError(index, "missing: the dataset was not packed (rerun `jaxskel data build`)")
   names = set()
-  with open(index) as f:
-    for line in f:
-      if line.strip():
-        names.add(json.loads(line)["name"])
+  try:
+    with open(index, encoding="utf-8") as f:
+      for k, line in enumerate(f, 1):
+        if line.strip():
+          row = json.loads(line)
+          if not isinstance(row, dict) or not isinstance(row.get("name"), str):
+            raise InputError(index, f"line {k}: no character name")
+          names.add(row["name"])
+  except (OSError, UnicodeDecodeError, ValueError) as e:
+    raise InputError(index, f"unreadable split index ({type(e).__name__})") from None
+  # Names become file names in out_dir: nothing with a folder in it ("../x", "a/b"), no hidden
+  # or absolute names, so nothing is ever written outside out_dir.  A dataset with such a name
+  # was tampered with: refused as a whole, before anything is written.
+  for name in sorted(names):
+    if not _SAFE_NAME.fullmatch(name):
+      raise InputError(index, f"character name {name[:80]!r} is not a plain file name (it "
+                       "would be written outside the output folder)")
   names = sorted(names)[:limit] if limit else sorted(names)
-  os.makedirs(out_dir, exist_ok=True)
+  atomic.make_output_dir(out_dir)
   written = []
   for name in names:
     marker_path = os.path.join(directory, "items", f"{name}.json")
     try:
-      marker = json.loads(Path(marker_path).read_text())
-    except (OSError, json.JSONDecodeError) as e:
+      marker = json.loads(Path(marker_path).read_text(encoding="utf-8"))
+      if not isinstance(marker, dict) or not isinstance(marker.get("meta") or {}, dict):
+        raise ValueError("not a JSON object")
+    except (OSError, UnicodeDecodeError, ValueError) as e:
       log(f"{name}: unreadable marker {marker_path} ({type(e).__name__}); skipped")
       continue
+    marker["name"] = name  # the file names come from the checked index name, never the marker
     source, meta = marker.get("source"), marker.get("meta") or {}
     try:
       if source == "procedural" and "seed" in meta:
@@ -801,11 +912,17 @@ def export_split(directory: str | os.PathLike, split: str, out_dir: str | os.Pat
         written += _export_copy(marker, out_dir, log)
         continue
     except JaxskelError as e:
-      log(f"{name}: cannot regenerate ({e}); skipped")
+      log(f"{name}: cannot export ({e}); skipped")
+      continue
+    except (TypeError, ValueError, KeyError) as e:  # a hand-edited marker: bad seed or config
+      log(f"{name}: bad marker {marker_path} ({type(e).__name__}: {e}); skipped")
       continue
     obj_out = os.path.join(out_dir, f"{name}.obj")
     rig_out = os.path.join(out_dir, f"{name}_rig.txt")
     rig_lib.write_rig_info(rig_out, rig)
     meshes.save_mesh(obj_out, mesh)
-    written += [obj_out, rig_out]
+    info_out = os.path.join(out_dir, f"{name}.json")
+    atomic.write_text(info_out, json.dumps({k: marker.get(k) for k in (
+        "name", "category", "source", "template", "num_joints")}))
+    written += [obj_out, rig_out, info_out]
   return written

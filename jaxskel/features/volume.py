@@ -10,9 +10,10 @@ has its centre at ``origin + voxel_size · (i, j, k)`` in the normalised frame (
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import zipfile
-from typing import ClassVar
+from typing import IO, ClassVar, Collection
 
 import numpy as np
 
@@ -297,21 +298,121 @@ def save_volume(path: str | os.PathLike, volume: FeatureVolume, *, compress: boo
       os.fsync(f.fileno())
 
 
+_NPY_KINDS = "biufSU"  # plain numbers, bools and strings: no objects, no structured records
+_NPY_HEADER_MAX = 10_000
+
+
+def read_npz(source: str | os.PathLike | IO[bytes], *, path: str | None,
+             max_array_bytes: int, max_total_bytes: int, keys: Collection[str] | None = None,
+             max_members: int = 64, what: str = ".npz") -> dict[str, np.ndarray]:
+  """The arrays of an ``.npz`` (a zip of ``.npy`` files) without trusting it: the member sizes
+  in the zip's central directory and each ``.npy`` header's shape and dtype are checked against
+  the limits *before* anything is inflated or allocated, so a zip bomb (gigabytes of zeros
+  compressed to kilobytes) or a header lying about its shape is refused, never unpacked.
+
+  `keys`: read only these members (others are not inflated).  No pickles, object or structured
+  dtypes.  Every problem is a one-line `InputError` naming `path`."""
+
+  def bad(problem):
+    return InputError(path, f"not a usable {what}: {problem}")
+
+  try:
+    zf = zipfile.ZipFile(source)
+  except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError, EOFError,
+          NotImplementedError) as e:
+    raise bad(f"not a zip archive ({str(e).splitlines()[0][:120] if str(e) else type(e).__name__})"
+              ) from None
+  with zf:
+    infos = zf.infolist()
+    if len(infos) > max_members:
+      raise bad(f"{len(infos)} members, more than {max_members}")
+    chosen, total = [], 0
+    for info in infos:
+      name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+      if keys is not None and name not in keys:
+        continue
+      if not info.filename.endswith(".npy") or info.is_dir():
+        raise bad(f"member {info.filename[:80]!r} is not an .npy array")
+      if info.file_size > max_array_bytes + _NPY_HEADER_MAX + 16:
+        raise bad(f"member {info.filename[:80]!r} inflates to {info.file_size:,} bytes, more "
+                  f"than the {max_array_bytes:,} an array may have")
+      total += info.file_size
+      if total > max_total_bytes:
+        raise bad(f"its arrays inflate to more than {max_total_bytes:,} bytes")
+      chosen.append((name, info))
+    out = {}
+    for name, info in chosen:
+      try:
+        with zf.open(info) as f:
+          out[name] = _read_npy(f, info, max_array_bytes, bad)
+      except InputError:
+        raise
+      except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError,
+              RuntimeError) as e:  # bad CRC, truncated, encrypted, unknown compression
+        msg = str(e).splitlines()[0][:160] if str(e) else type(e).__name__
+        raise bad(f"member {info.filename[:80]!r}: {msg}") from None
+  return out
+
+
+def _read_npy(f, info: zipfile.ZipInfo, max_array_bytes: int, bad) -> np.ndarray:
+  version = np.lib.format.read_magic(f)
+  if version == (1, 0):
+    shape, fortran, dtype = np.lib.format.read_array_header_1_0(f, _NPY_HEADER_MAX)
+  elif version in ((2, 0), (3, 0)):
+    shape, fortran, dtype = np.lib.format.read_array_header_2_0(f, _NPY_HEADER_MAX)
+  else:
+    raise bad(f"member {info.filename!r}: .npy version {version}")
+  if dtype.hasobject or dtype.kind not in _NPY_KINDS or dtype.fields is not None or (
+      dtype.subdtype is not None):
+    raise bad(f"member {info.filename!r} has dtype {dtype}, not plain numbers")
+  if any(not isinstance(n, int) or n < 0 for n in shape) or len(shape) > 8:
+    raise bad(f"member {info.filename!r} has shape {shape}")
+  nbytes = math.prod(shape) * dtype.itemsize
+  if nbytes > max_array_bytes:
+    raise bad(f"member {info.filename!r} claims shape {shape} of {dtype} ({nbytes:,} bytes), "
+              f"more than the {max_array_bytes:,} an array may have")
+  held = info.file_size - f.tell()
+  if held != nbytes:
+    raise bad(f"member {info.filename!r} claims shape {shape} of {dtype} ({nbytes:,} bytes) "
+              f"but holds {max(held, 0):,}")
+  buf = bytearray(nbytes)
+  view, n = memoryview(buf), 0
+  while n < nbytes:
+    k = f.readinto(view[n:])
+    if not k:
+      raise bad(f"member {info.filename!r} is truncated")
+    n += k
+  array = np.frombuffer(buf, dtype=dtype)
+  return array.reshape(shape[::-1]).T if fortran else array.reshape(shape)
+
+
+MAX_VOLUME_ARRAY_BYTES = 8 * MAX_RESOLUTION ** 3  # one float64 channel at the largest grid
+MAX_VOLUME_BYTES = 8 * MAX_VOLUME_ARRAY_BYTES
+
+
 def load_volume(path: str | os.PathLike) -> FeatureVolume:
-  """Reads a file written by `save_volume`; every problem is a one-line `InputError`."""
+  """Reads a file written by `save_volume`; every problem is a one-line `InputError` (and a
+  hostile file, e.g. a zip bomb, is refused before it is inflated: `read_npz`)."""
   path = os.fspath(path)
   if not os.path.isfile(path):
     raise InputError(path, "no such file")
+  if os.path.getsize(path) > MAX_VOLUME_BYTES:
+    raise InputError(path, f"{os.path.getsize(path):,} bytes, larger than a feature volume "
+                     f"can be ({MAX_VOLUME_BYTES:,})")
+  names = _ARRAY_KEYS + ("origin", "voxel_size", "scale", "translation", "format",
+                         "format_version")
   try:
-    with np.load(path, allow_pickle=False) as z:
-      data = {k: z[k] for k in z.files}
-  except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
-    msg = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
-    raise InputError(path, f"not a feature volume (.npz): {msg}") from None
-  if str(data.get("format", "")) != FORMAT_NAME:
+    with open(path, "rb") as f:
+      data = read_npz(f, path=path, max_array_bytes=MAX_VOLUME_ARRAY_BYTES,
+                      max_total_bytes=MAX_VOLUME_BYTES, keys=names, what="feature volume (.npz)")
+  except OSError as e:
+    raise InputError(path, f"cannot read: {e.strerror or e}") from None
+  if data.get("format") is None or data["format"].shape != () or str(data["format"]) != \
+      FORMAT_NAME:
     raise InputError(path, "not a jaxskel feature volume (no 'format' entry; write it with "
                      "`jaxskel features`)")
-  version = int(data.get("format_version", -1))
+  fv = data.get("format_version")
+  version = int(fv) if fv is not None and fv.shape == () and fv.dtype.kind in "iu" else -1
   if version != FORMAT_VERSION:
     raise InputError(path, f"feature volume format version {version}, this jaxskel reads "
                      f"{FORMAT_VERSION}")
