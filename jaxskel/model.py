@@ -55,6 +55,11 @@ class ModelConfig:
     training data, too narrow a range for the dense layer to pick up in a short run: the model
     trained that way ignored its control.  control_log_mean / control_log_std: the training
     data's statistics of log g (set by the preset from a built dataset, `jaxskel data stats`).
+  control_film: also condition every decoder level and the heads' input on the encoded
+    granularity by FiLM (``x · (1 + γ(z)) + β(z)``, per channel, γ and β linear in z and
+    initialised at zero, so a warm-started network starts out unchanged).  The paper's
+    network sees the granularity only at the bottleneck; FiLM gives it a direct path to the
+    fine levels where joints of thin parts appear or vanish.
   in_channels: input channels (5: sdf, k1, k2, lsd, density; fewer for channel ablations).
   conv_impl: convolution formulation, see `jaxskel.model.conv3d` ("auto": "wide_out" on the CPU,
     "xla" (lax's own 3D conv, cuDNN on a GPU) elsewhere; every choice shares one parameter tree).
@@ -76,6 +81,7 @@ class ModelConfig:
   control_log_mean: float = 0.0
   control_log_std: float = 1.0
   control_clip: float = 3.0
+  control_film: bool = False
   in_channels: int = 5
   conv_impl: str = "auto"
   dtype: str = "float32"
@@ -473,12 +479,21 @@ class Hourglass(_Ctx):
     b = ResBlock(cfg, b.shape[-1], name="ResBlock_3")(b, train)
     d = ResBlock(cfg, f3, name="ResBlock_4")(b, train)
     d = self.up(f2, d, train, 0) + ResBlock(cfg, f2, name="ResBlock_5")(e2, train)
-    d = ResBlock(cfg, f2, name="ResBlock_6")(d, train)
+    d = self.film(ResBlock(cfg, f2, name="ResBlock_6")(d, train), control, 0)
     d = self.up(f1, d, train, 1) + ResBlock(cfg, f1, name="ResBlock_7")(e1, train)
-    d = ResBlock(cfg, f1, name="ResBlock_8")(d, train)
+    d = self.film(ResBlock(cfg, f1, name="ResBlock_8")(d, train), control, 1)
     d = (self.up(cfg.stem_features, d, train, 2)
          + ResBlock(cfg, cfg.stem_features, name="ResBlock_9")(e0, train))
+    d = self.film(d, control, 2)
     return Head(cfg, name="joint_head")(d, train), Head(cfg, name="bone_head")(d, train)
+
+  def film(self, x, control, k: int):
+    if not (self.cfg.control_film and self.cfg.use_control):
+      return x
+    z = encode_control(control, cfg=self.cfg).reshape(-1, 1)
+    gb = nn.Dense(2 * x.shape[-1], kernel_init=nn.initializers.zeros, name=f"film_{k}")(z)
+    gamma, beta = jnp.split(gb.astype(x.dtype), 2, axis=-1)
+    return x * (1 + gamma[:, None, None, None, :]) + beta[:, None, None, None, :]
 
   def up(self, features, x, train, k: int):
     x = ConvTranspose(features, use_bias=False, dtype=self.dtype, name=f"ConvTranspose_{k}")(x)

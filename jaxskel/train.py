@@ -699,8 +699,12 @@ def load_warm_start(path: str):
 
 
 def warm_start(state: TrainState, path: str, *, log: Callable[[str], None]) -> TrainState:
-  """`state` with parameters and batch statistics from a model folder (``"default"``: the
-  shipped model); every array must match in shape (a different architecture is an error)."""
+  """`state` with parameters and batch statistics from a model folder or training workdir
+  (``"default"``: the shipped model).  Every array of the loaded model must exist here with
+  the same shape; arrays only this model has (a layer added to the architecture, e.g. FiLM
+  conditioning) keep their initial values and are listed."""
+  from flax import traverse_util
+
   from jaxskel import inference
 
   if path == "default":
@@ -708,17 +712,24 @@ def warm_start(state: TrainState, path: str, *, log: Callable[[str], None]) -> T
     if not path:
       raise JaxskelError("train.init_from='default': no model ships with this installation")
   loaded = inference.load_model(path)
-  new = {"params": loaded.params, "batch_stats": loaded.batch_stats}
-  old = {"params": state.params, "batch_stats": state.batch_stats}
-  if jax.tree_util.tree_structure(new) != jax.tree_util.tree_structure(old) or any(
-      np.shape(a) != np.shape(b) for a, b in zip(jax.tree_util.tree_leaves(new),
-                                                 jax.tree_util.tree_leaves(old))):
-    raise JaxskelError(f"train.init_from {path!r}: its parameters do not match this model")
-  new = jax.tree_util.tree_map(lambda a, b: jnp.asarray(a, b.dtype), new, old)
-  log(f"warm start from {loaded.source}")
+  out = {}
+  fresh = []
+  for part in ("params", "batch_stats"):
+    old = traverse_util.flatten_dict(jax.device_get(getattr(state, part)) or {})
+    new = traverse_util.flatten_dict(jax.device_get(getattr(loaded, part)) or {})
+    bad = [k for k in new if k not in old or np.shape(new[k]) != np.shape(old[k])]
+    if bad:
+      raise JaxskelError(f"train.init_from {path!r}: its parameters do not match this model "
+                         f"({'/'.join(map(str, bad[0]))} and {len(bad) - 1} more)")
+    fresh += ["/".join(map(str, k)) for k in old if k not in new]
+    out[part] = traverse_util.unflatten_dict(
+        {k: jnp.asarray(new[k], np.asarray(v).dtype) if k in new else v for k, v in old.items()})
+  log(f"warm start from {loaded.source}" + (f"; {len(fresh)} new arrays keep their "
+                                            f"initial values ({', '.join(fresh[:4])}...)"
+                                            if fresh else ""))
   # Adam's moments start at zero whatever the parameters, so the fresh state's optimizer
   # state stays valid.
-  return state.replace(params=new["params"], batch_stats=new["batch_stats"])
+  return state.replace(params=out["params"], batch_stats=out["batch_stats"])
 
 
 def read_metrics(workdir: str) -> list[dict]:

@@ -319,3 +319,29 @@ def test_stop_resume_from_a_carried_folder_and_warm_start(tiny, tmp_path):
       tiny, **{"train.steps": 1, "model.stem_features": 6, "train.init_from": str(exported)}))
   with pytest.raises(JaxskelError, match="do not match"):
     train.fit(wrong, str(tmp_path / "x"), **quiet)
+
+
+def test_film_conditioning_starts_as_identity_and_learns():
+  base = model.ModelConfig(grid=16, num_modules=1, stem_features=4, encoder_features=(4, 6, 8),
+                           control_encoding="log", control_log_mean=-4.0)
+  film = model.ModelConfig(**{**base.__dict__, "control_film": True})
+  p0, s0 = model.init(jax.random.key(0), cfg=base)
+  p1, s1 = model.init(jax.random.key(0), cfg=film)
+  extra = set(p1["module_0"]) - set(p0["module_0"])
+  assert extra == {"film_0", "film_1", "film_2"}
+  for k in extra:  # zero-initialised: the FiLM network computes what the plain one does
+    p1["module_0"][k] = jax.tree_util.tree_map(jnp.zeros_like, p1["module_0"][k])
+  merged = {**p1, "module_0": {**p1["module_0"], **p0["module_0"]}}
+  merged = {**p0, **{k: v for k, v in merged.items()}}
+  vol = jax.random.normal(jax.random.key(1), (1, 16, 16, 16, 5))
+  c = jnp.asarray([0.02])
+  a = model.apply(p0, s0, vol, c, train=False, rng=None, cfg=base)[0][-1][0]
+  b = model.apply(merged, s1, vol, c, train=False, rng=None, cfg=film)[0][-1][0]
+  np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+
+  def loss(p):
+    out = model.apply(p, s1, vol, c, train=False, rng=None, cfg=film)[0][-1][0]
+    return jnp.mean(out ** 2)
+
+  g = jax.grad(loss)(merged)
+  assert float(jnp.abs(g["module_0"]["film_2"]["kernel"]).max()) > 0

@@ -17,13 +17,15 @@ training record (what teaches the granularity input):
         --resolution 48 --augment 3 --coarse 1 --workers 2 --out data/artist-48
     jaxskel data build --source procedural -n 200 --resolution 48 --augment 1 --coarse 1 \
         --workers 2 --out data/proc-48
+    jaxskel data build --source procedural -n 160 --seed 1 --resolution 48 --augment 1 \
+        --coarse 1 --workers 2 --out data/zoo-48     # generator 1.1: game-character traits
     jaxskel data build --source makehuman -n 50 --resolution 48 --augment 0 --coarse 1 \
         --workers 2 --out data/mh-48
 
 The granularity enters as a standardised log (``control_encoding="log"``; mean and spread of
 log g over those training records), joints outside the shape are snapped onto it in the
 targets (``targets.outside="snap"``), each skeleton template's records are drawn with weight
-1/√(its records) and the artist data is half of the stream.  The run starts from the
+1/√(its records) and the artist data is half of the stream (3 : 1 : 1 : 1).  The run starts from the
 previously shipped model's parameters (``train.init_from="default"``) and may span machines:
 ``--cfg.train.resume_from=experiments/state/cpu`` carries it from the committed state.
 
@@ -41,13 +43,13 @@ from jaxskel.train import DataConfig, ExperimentConfig, OptimConfig, TrainConfig
 def get_config(arg=None):
   cfg = ExperimentConfig(
       name="cpu",
-      model=ModelConfig(grid=48, num_modules=1, control_encoding="log", control_log_mean=-3.7,
-                        control_log_std=1.2),
+      model=ModelConfig(grid=48, num_modules=1, control_encoding="log", control_log_mean=-3.45,
+                        control_log_std=1.25),
       targets=TargetConfig(outside="snap"),
       optim=OptimConfig(lr=5e-4, weight_decay=1e-4, schedule="cosine", warmup_steps=100,
                         grad_clip_norm=1.0),
-      data=DataConfig(dir="data/artist-48,data/proc-48,data/mh-48", batch_size=4,
-                      max_joints=192, balance_power=0.5, dir_weights=(2.0, 1.0, 1.0)),
+      data=DataConfig(dir="data/artist-48,data/proc-48,data/zoo-48,data/mh-48", batch_size=4,
+                      max_joints=192, balance_power=0.5, dir_weights=(3.0, 1.0, 1.0, 1.0)),
       train=TrainConfig(steps=2400, eval_every=200, checkpoint_every=200, log_every=10,
                         init_from="default"),
   )
