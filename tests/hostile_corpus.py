@@ -185,6 +185,10 @@ def build(root: str | os.PathLike, *, model: str | None = None) -> list[Case]:
                                            r("out", f"{stem}.npz"), "--resolution", "16"),
                       name, (r("out", f"{stem}.npz"),)))
   cases.append(Case("info-extreme", ("info", r("meshes", "extreme.obj")), "extreme.obj"))
+  # 10⁶ faces against a limit of 1,000: refused after the first lines over it, not parsed whole
+  _write(root / "meshes" / "long.obj", TETRA + "f 1 2 3\n" * 1_000_000)
+  cases.append(Case("info-long-obj", ("info", r("meshes", "long.obj"), "--max-faces", "1000"),
+                    "long.obj"))
   cases.append(Case("bind-extreme", ("bind", r("meshes", "extreme.obj"), str(rig), "-o",
                                      r("out", "x.json")), "extreme.obj", (r("out", "x.json"),)))
 
@@ -195,11 +199,22 @@ def build(root: str | os.PathLike, *, model: str | None = None) -> list[Case]:
       "empty_rig.txt": "",
       "garbage_rig.txt": os.urandom(500),
       "nan_rig.txt": RIG.replace("0.3 0.3 0.3", "nan 0 0"),
+      # a declared vertex index far beyond the lines that back it (dense weights of 10⁹ rows)
+      "huge_vid_rig.txt": "joints a 0 0 0\njoints b 0 1 0\nroot a\nhier a b\n"
+                          "skin 1000000000 a 1\n",
   }
   for name, data in rigs.items():
     _write(root / "rigs" / name, data)
     cases.append(Case(f"bind-{name}", ("bind", str(mesh), r("rigs", name), "-o",
                                        r("out", "b.json")), name, (r("out", "b.json"),)))
+  # a 10⁵-joint chain: read in linear time, and refused by the GLB writer's joint limit before
+  # any skin-weight (bone-heat) work
+  _write(root / "rigs" / "long_chain_rig.txt", "".join(
+      f"joints j{i} 0 {i} 0\n" for i in range(100_000)) + "root j0\n" + "".join(
+      f"hier j{i - 1} j{i}\n" for i in range(1, 100_000)))
+  cases.append(Case("bind-long-chain-glb", ("bind", str(mesh), r("rigs", "long_chain_rig.txt"),
+                                            "-o", r("out", "chain.glb")), "chain.glb",
+                    (r("out", "chain.glb"),)))
   _write(root / "rigs" / "bad.json", '{"format": "jaxskel-skeleton/1", "joints": [[0,0,0]], '
          '"parents": [0]}')
   cases.append(Case("bind-self-parent-json", ("bind", str(mesh), r("rigs", "bad.json"), "-o",

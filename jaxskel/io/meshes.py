@@ -179,12 +179,19 @@ def _read_off(path: str) -> tuple[np.ndarray, np.ndarray]:
   return v, _triangulate(polys)
 
 
-def _read_obj(path: str) -> tuple[np.ndarray, np.ndarray]:
+def _read_obj(path: str, cfg: LoadConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
   """OBJ: vertices and polygons of any size (negative, relative indices too); other records
-  (normals, texture coordinates, groups, materials) are ignored."""
+  (normals, texture coordinates, groups, materials) are ignored.  With `cfg`, reading stops
+  as soon as the vertex or face count passes its limit (a 10⁷-line file is refused after
+  the first lines over the limit, not after parsing it whole)."""
   verts, polys = [], []
+  max_v = cfg.max_vertices if cfg is not None else None
+  max_f = cfg.max_faces if cfg is not None else None
   with open(path, "rb") as f:
     for lineno, raw in enumerate(f, 1):
+      if max_v is not None and (len(verts) > max_v or len(polys) > max_f):
+        raise InputError(path, f"line {lineno}: more than {max_v} vertices or {max_f} "
+                         "faces: over the limit (raise --max-faces)")
       if raw.startswith(b"v "):
         parts = raw.split()
         if len(parts) < 4:
@@ -241,7 +248,7 @@ def load_mesh(path: str | os.PathLike, *, cfg: LoadConfig = LoadConfig()) -> Mes
     imported = gltf.read_gltf(path)
     v, f = imported.vertices, imported.faces
   elif ext == ".obj":
-    v, f = _read_obj(path)
+    v, f = _read_obj(path, cfg)
   elif ext == ".off":
     v, f = _read_off(path)
   else:

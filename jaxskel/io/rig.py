@@ -188,6 +188,10 @@ def write_rig_info(path: str | os.PathLike, rig: Rig | Skeleton, **kwargs) -> No
   atomic.write_text(path, format_rig_info(rig, **kwargs))
 
 
+MAX_UNSKINNED_VERTICES = 1 << 16  # vertices a rig_info file may leave without a skin line
+MAX_WEIGHT_ENTRIES = 1 << 28  # dense N × J weights (2 GiB of float64)
+
+
 def parse_rig_info(text: str, *, path: str | os.PathLike | None = None,
                    num_vertices: int | None = None) -> Rig:
   """Parses rig_info text.  Raises `InputError` naming the line for anything malformed."""
@@ -274,11 +278,19 @@ def parse_rig_info(text: str, *, path: str | os.PathLike | None = None,
 
   weights = None
   if skin:
-    n = max(v for v, _, _ in skin) + 1
+    top = max(skin, key=lambda s: s[0])
+    n = top[0] + 1
     if num_vertices is not None:
       if n > num_vertices:
         raise InputError(path, f"skin names vertex {n - 1} but the mesh has {num_vertices} vertices")
       n = num_vertices
+    elif n > 2 * len(skin) + MAX_UNSKINNED_VERTICES:
+      # Declared sizes are bounded by the lines that back them: a vertex index far beyond the
+      # number of skin lines would make the dense weight matrix of zeros unbounded.
+      fail(top[2], f"skin names vertex {n - 1} but the file has only {len(skin)} skin lines")
+    if n * max(len(names), 1) > MAX_WEIGHT_ENTRIES:
+      raise InputError(path, f"{n} vertices × {len(names)} joints of skin weights: over the "
+                       f"limit of {MAX_WEIGHT_ENTRIES} entries")
     weights = np.zeros((n, len(names)))
     for vid, pairs, lineno in skin:
       for name, w in pairs:
