@@ -12,8 +12,16 @@ writes a built dataset's test split in that form).  Methods:
   geometric        mesh contraction (skeletor) made a tree (`jaxskel.baselines`)
 
 Writes OUT/NAME-METHOD.csv per folder and method (per-character rows), OUT/table.md (the mean
-table in the paper's layout plus RigNet's measures), OUT/granularity.csv and, with --plot,
-the joint count against the granularity (mean over the characters of the first folder).
+table in the paper's layout plus RigNet's measures, then the same per category: humanoid,
+quadruped, creature, and chain rigs, i.e. references whose bones form one path), OUT/granularity.csv
+and, with --plot, the joint count against the granularity (mean over the characters of the
+first folder).  --workdir adds the training curve (OUT/curve.csv, --curve-plot PNG), the
+wall time and examples per second of that run; --dataset adds record counts per split of the
+datasets it trained on.  --notes BUILD_NOTES.md replaces the text between
+``<!-- report:begin -->`` and ``<!-- report:end -->`` there with OUT/report.md.
+
+Categories come from NAME.json beside a character (``jaxskel data export`` writes it) or from
+the table of a README.md in the folder or its parent (the real-dev and train-artist layout).
 """
 
 from __future__ import annotations
@@ -21,7 +29,9 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import json
 import os
+import re
 import sys
 import time
 import warnings
@@ -69,12 +79,127 @@ def run_methods(chars, model, methods, control):
   return out, seconds
 
 
+def categories_of(folder) -> dict[str, str]:
+  """name → category label, from NAME.json files and README tables ("| # | name | category |")."""
+  out = {}
+  dirs = {folder} | {os.path.dirname(os.path.realpath(os.path.join(folder, f)))
+                     for f in os.listdir(folder) if f.endswith(".obj")}
+  readmes = {os.path.join(d, name) for d in dirs for name in ("README.md", "../README.md")}
+  for readme in sorted(readmes):
+    if os.path.exists(readme):
+      for line in open(readme, encoding="utf-8", errors="replace"):
+        m = re.match(r"\|\s*\d+\s*\|\s*([^|\s]+)\s*\|\s*([^|]+?)\s*\|", line)
+        if m:
+          out.setdefault(m.group(1), m.group(2))
+  for f in os.listdir(folder):
+    if f.endswith(".json"):
+      try:
+        info = json.load(open(os.path.join(folder, f)))
+      except (OSError, ValueError):
+        continue
+      if isinstance(info, dict) and info.get("category"):
+        out[f[:-5]] = str(info["category"])
+        if info.get("source") == "makehuman":
+          out[f[:-5]] = "humanoid"
+  return out
+
+
+def group_of(label: str, ref) -> str:
+  """The report's four groups: chain rigs (the bones form one path: no joint has more than
+  two bone neighbours, as the 4-joint Body-Head-Head2-Head3 blob rigs), else by the label."""
+  degree = np.bincount(ref.parents[ref.parents >= 0], minlength=ref.num_joints) + (
+      ref.parents >= 0)
+  if degree.max(initial=0) <= 2:
+    return "chain rigs"
+  label = (label or "").lower()
+  if "humanoid" in label or label in ("biped", "makehuman"):
+    return "humanoid"
+  if "quadruped" in label:
+    return "quadruped"
+  return "creature"
+
+
+def curve_rows(workdir: str) -> list[dict]:
+  """Per evaluation step: validation loss and skeleton CDs, and the mean training loss over
+  the steps since the previous evaluation."""
+  from jaxskel import train
+
+  rows = train.read_metrics(workdir)
+  out, window = [], []
+  for r in rows:
+    if r["split"] == "train":
+      window.append(r["loss"])
+    elif r["split"] == "val":
+      out.append({"step": r["step"], "train_loss": float(np.mean(window)) if window else None,
+                  "val_loss": r["loss"], "val_cd_joint": r.get("cd_joint"),
+                  "val_cd_joint2bone": r.get("cd_joint2bone"),
+                  "val_pred_joints": r.get("pred_joints"), "val_ref_joints": r.get("ref_joints")})
+      window = []
+  return out
+
+
+def run_time(workdir: str) -> dict:
+  from jaxskel import train
+
+  rows = [r for r in train.read_metrics(workdir) if r["split"] == "train"]
+  if len(rows) < 2:
+    return {}
+  eps = [r["examples_per_second"] for r in rows if "examples_per_second" in r]
+  return {"steps": rows[-1]["step"], "wall_minutes": (rows[-1]["time"] - rows[0]["time"]) / 60,
+          "examples_per_second": float(np.median(eps)) if eps else None}
+
+
+def plot_training_curve(rows, path):
+  from matplotlib.backends.backend_agg import FigureCanvasAgg
+  from matplotlib.figure import Figure
+
+  fig = Figure(figsize=(7, 3.4), dpi=120, layout="constrained")
+  FigureCanvasAgg(fig)
+  a, b = fig.subplots(1, 2)
+  steps = [r["step"] for r in rows]
+  a.plot(steps, [r["train_loss"] for r in rows], marker="o", label="train (mean since last eval)")
+  a.plot(steps, [r["val_loss"] for r in rows], marker="o", label="validation")
+  a.set_xlabel("step"), a.set_ylabel("loss"), a.legend()
+  b.plot(steps, [r["val_cd_joint"] for r in rows], marker="o", label="CD-joint")
+  b.plot(steps, [r["val_cd_joint2bone"] for r in rows], marker="o", label="CD-joint2bone")
+  b.set_xlabel("step"), b.set_ylabel("% of the voxel extent (validation)"), b.legend()
+  fig.savefig(path)
+
+
 def write_csv(path, rows):
   with open(path, "w", newline="") as f:
     w = csv.DictWriter(f, fieldnames=list(rows[0]))
     w.writeheader()
     w.writerows([{k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()}
                  for r in rows])
+
+
+BEGIN, END = "<!-- report:begin -->", "<!-- report:end -->"
+
+
+def replace_section(path: str, text: str, command: str) -> bool:
+  """Replaces what lies between the BEGIN and END markers of `path` with `text` (and a line
+  naming the command that wrote it); False when the file has no such section."""
+  notes = open(path, encoding="utf-8").read()
+  if BEGIN not in notes or END not in notes.split(BEGIN, 1)[1]:
+    return False
+  head, rest = notes.split(BEGIN, 1)
+  _, tail = rest.split(END, 1)
+  with open(path, "w", encoding="utf-8") as f:
+    f.write(f"{head}{BEGIN}\n<!-- written by: {command} -->\n\n{text.strip()}\n{END}{tail}")
+  return True
+
+
+def _f(v, digits=2):
+  return "–" if v is None else f"{v:.{digits}f}"
+
+
+def _row(label, method, rows, seconds):
+  mean = {k: float(np.mean([r[k] for r in rows])) for k in COLUMNS}
+  return (f"| {label} | {method} | " + " | ".join(f"{mean[k]:.2f}%" for k in COLUMNS)
+          + f" | {np.mean([r['joints'] for r in rows]):.1f} "
+          f"({np.mean([r['ref_joints'] for r in rows]):.1f}) | "
+          + ("" if seconds is None else f"{seconds:.1f}") + " |")
 
 
 def granularity_curve(chars, model, controls):
@@ -121,6 +246,11 @@ def main(argv=None):
   p.add_argument("--granularity", default="0,0.01,0.02,0.05,0.1,0.2,0.4,0.7,1",
                  help="granularities of the joint-count curve")
   p.add_argument("--plot", default=None, help="write the granularity plot here (.png)")
+  p.add_argument("--workdir", default=None, help="the training workdir of the model (curve, time)")
+  p.add_argument("--curve-plot", default=None, help="write the training curve here (.png)")
+  p.add_argument("--dataset", action="append", default=[], help="a dataset it trained on "
+                 "(record counts per split; repeatable)")
+  p.add_argument("--notes", default=None, help="replace the report section of this file")
   p.add_argument("--out", required=True)
   args = p.parse_args(argv)
   os.makedirs(args.out, exist_ok=True)
@@ -131,23 +261,63 @@ def main(argv=None):
   table = ["| data | method | " + " | ".join(HEAD) + " | joints (ref) | s / character |",
            "|" + "---|" * (len(HEAD) + 4)]
   first_chars = None
+  cat_table = list(table)
   for spec in args.data:
     label, folder = spec.split("=", 1)
     chars = tune.characters_in(folder, limit=args.limit)
     first_chars = first_chars or chars
+    cats = categories_of(folder)
+    groups = {name: group_of(cats.get(name, ""), ref) for name, _, ref in chars}
     print(f"{label}: {len(chars)} characters", file=sys.stderr)
     res, secs = run_methods(chars, model, methods, control)
     for m in methods:
-      rows = res[m]
+      rows = [{**r, "group": groups[r["name"]]} for r in res[m]]
       write_csv(os.path.join(args.out, f"{label}-{m}.csv"), rows)
-      mean = {k: float(np.mean([r[k] for r in rows])) for k in COLUMNS}
-      table.append(f"| {label} ({len(rows)}) | {m} | " + " | ".join(f"{mean[k]:.2f}%" for k in COLUMNS)
-                   + f" | {np.mean([r['joints'] for r in rows]):.1f} "
-                   f"({np.mean([r['ref_joints'] for r in rows]):.1f}) | {secs[m] / len(rows):.1f} |")
+      table.append(_row(f"{label} ({len(rows)})", m, rows, secs[m] / len(rows)))
+      for g in ("humanoid", "quadruped", "creature", "chain rigs"):
+        sub = [r for r in rows if r["group"] == g]
+        if sub:
+          cat_table.append(_row(f"{label}: {g} ({len(sub)})", m, sub, None))
   text = "\n".join(table) + f"\n\n(granularity {control:g}; model {path})\n"
+  text += "\nPer category (chain rigs: references whose bones form one path):\n\n"
+  text += "\n".join(cat_table) + "\n"
   with open(os.path.join(args.out, "table.md"), "w") as f:
     f.write(text)
   print(text)
+  report = ["### Held-out results", "", text]
+  if args.workdir:
+    rows = curve_rows(args.workdir)
+    if rows:
+      write_csv(os.path.join(args.out, "curve.csv"), rows)
+      if args.curve_plot:
+        plot_training_curve(rows, args.curve_plot)
+      rt = run_time(args.workdir)
+      report += ["### Training curve", "",
+                 "| step | train loss | val loss | val CD-joint | val CD-joint2bone | joints pred / ref |",
+                 "|---|---|---|---|---|---|"]
+      report += [f"| {r['step']} | {_f(r['train_loss'], 4)} | {_f(r['val_loss'], 4)} | "
+                 f"{_f(r['val_cd_joint'])} | {_f(r['val_cd_joint2bone'])} | "
+                 f"{_f(r['val_pred_joints'], 1)} / {_f(r['val_ref_joints'], 1)} |" for r in rows]
+      if rt:
+        report += ["", f"{rt['steps']} steps in {rt['wall_minutes']:.1f} min of wall time "
+                   f"(median {_f(rt['examples_per_second'])} examples/s)."]
+      report.append("")
+  if args.dataset:
+    from jaxskel.data import dataset as dataset_lib
+
+    report += ["### Data", "", "| dataset | train records (characters) | val | test |",
+               "|---|---|---|---|"]
+    for d in args.dataset:
+      sp = dataset_lib.read_manifest(d)["splits"]
+      report.append(f"| {os.path.basename(os.path.normpath(d))} | " + " | ".join(
+          f"{sp[k]['records']} ({sp[k]['characters']})" for k in ("train", "val", "test")) + " |")
+    report.append("")
+  with open(os.path.join(args.out, "report.md"), "w") as f:
+    f.write("\n".join(report))
+  if args.notes:
+    cmd = "python experiments/report.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    if not replace_section(args.notes, "\n".join(report), cmd):
+      print(f"{args.notes}: no {BEGIN} ... {END} section; not changed", file=sys.stderr)
   if args.granularity:
     controls = [float(c) for c in args.granularity.split(",")]
     rows = granularity_curve(first_chars, model, controls)

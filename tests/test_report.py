@@ -1,0 +1,71 @@
+"""experiments/report.py: categories, the report's groups, the training curve and the notes
+section it rewrites (the model runs themselves are the library's, tested elsewhere)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from jaxskel.io.rig import Skeleton
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import report  # noqa: E402
+
+
+def _sk(parents):
+  return Skeleton(np.arange(len(parents) * 3, dtype=float).reshape(-1, 3), parents, ())
+
+
+def test_groups_chain_rigs_by_the_tree_and_the_rest_by_label():
+  blob = _sk([1, -1, 1, 2])  # Body <- Head -> Head2 -> Head3: one path, rooted in the middle
+  star = _sk([-1, 0, 0, 0])
+  assert report.group_of("humanoid creature", blob) == "chain rigs"
+  assert report.group_of("blob creature (4-joint chain)", star) == "creature"
+  assert report.group_of("winged humanoid creature", star) == "humanoid"
+  assert report.group_of("biped", star) == "humanoid"
+  assert report.group_of("quadruped", star) == "quadruped"
+  assert report.group_of("fish", star) == "creature"
+
+
+def test_categories_from_readme_tables_and_json(tmp_path):
+  (tmp_path / "README.md").write_text(
+      "| # | name | category | joints |\n|---|---|---|---|\n| 1 | a_Cat | blob creature | 4 |\n")
+  conv = tmp_path / "converted"
+  conv.mkdir()
+  (conv / "a_Cat.obj").write_text("")
+  (conv / "p_1.obj").write_text("")
+  (conv / "p_1.json").write_text(json.dumps({"category": "robot", "source": "procedural"}))
+  (conv / "m_1.json").write_text(json.dumps({"category": "humanoid", "source": "makehuman"}))
+  cats = report.categories_of(str(conv))
+  assert cats["a_Cat"] == "blob creature" and cats["p_1"] == "robot"
+  assert cats["m_1"] == "humanoid"
+
+
+def test_curve_rows_and_run_time(tmp_path):
+  rows = [{"step": 10, "split": "train", "loss": 1.0, "time": 100.0, "examples_per_second": 2},
+          {"step": 20, "split": "train", "loss": 0.5, "time": 160.0, "examples_per_second": 4},
+          {"step": 20, "split": "val", "loss": 0.7, "cd_joint": 5.0, "cd_joint2bone": 3.0,
+           "pred_joints": 10, "ref_joints": 12, "time": 161.0},
+          {"step": 30, "split": "train", "loss": 0.25, "time": 220.0, "examples_per_second": 4}]
+  (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+  (c,) = report.curve_rows(str(tmp_path))
+  assert c["step"] == 20 and c["train_loss"] == 0.75 and c["val_loss"] == 0.7
+  t = report.run_time(str(tmp_path))
+  assert t["steps"] == 30 and t["wall_minutes"] == 2.0 and t["examples_per_second"] == 4
+
+
+def test_replace_section_keeps_the_rest(tmp_path):
+  p = tmp_path / "NOTES.md"
+  p.write_text(f"# a\n\n{report.BEGIN}\nold\n{report.END}\n\n# b\n")
+  assert report.replace_section(str(p), "new table", "python experiments/report.py --x")
+  text = p.read_text()
+  assert "old" not in text and "new table" in text and text.startswith("# a")
+  assert text.endswith(f"{report.END}\n\n# b\n") and "--x" in text
+  assert report.replace_section(str(p), "newer", "c")
+  assert "new table" not in p.read_text()
+  q = tmp_path / "OTHER.md"
+  q.write_text("no markers")
+  assert not report.replace_section(str(q), "x", "c") and q.read_text() == "no markers"
