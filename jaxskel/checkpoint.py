@@ -219,3 +219,29 @@ def load_params(directory: str | os.PathLike, abstract: Any | None = None) -> An
     first = str(e).splitlines()[0][:200] if str(e) else ""
     raise InputError(given, f"unreadable parameters ({type(e).__name__}"
                      f"{': ' + first if first else ''})") from None
+
+
+def carry_state(directory: str | os.PathLike, out_dir: str | os.PathLike, *,
+                step: int | None = None) -> int:
+  """Copies one complete checkpoint (the latest, or `step`) of a checkpoints folder into
+  `out_dir` as a checkpoints folder of its own (train state: params, batch statistics,
+  optimizer state, step; and its meta), replacing what was there atomically.  This is what a
+  run carried across machines in a repository resumes from (``train.resume_from``).
+  Returns the step."""
+  directory, out_dir = os.path.abspath(os.fspath(directory)), os.path.abspath(os.fspath(out_dir))
+  with Checkpointer(directory, keep_best=False) as c:
+    steps = c.steps()
+  if not steps:
+    raise ValueError(f"{directory}: no complete checkpoint")
+  s = steps[-1] if step is None else int(step)
+  if s not in steps:
+    raise ValueError(f"{directory}: no checkpoint {s} (have {steps})")
+  tmp = out_dir + ".partial"
+  if os.path.exists(tmp):
+    shutil.rmtree(tmp)
+  os.makedirs(tmp)
+  shutil.copytree(os.path.join(directory, str(s)), os.path.join(tmp, str(s)))
+  if os.path.exists(out_dir):
+    shutil.rmtree(out_dir)
+  os.replace(tmp, out_dir)
+  return s

@@ -709,6 +709,20 @@ def cmd_export_model(args) -> int:
       src_real + os.sep):
     raise InputError(args.output, f"overlaps the model being exported ({args.checkpoint}); "
                      "export into another folder")
+  if args.state:
+    from jaxskel import checkpoint
+
+    ck = os.path.join(args.checkpoint, "checkpoints") if os.path.isdir(
+        os.path.join(args.checkpoint, "checkpoints")) else args.checkpoint
+    try:
+      s = checkpoint.carry_state(ck, args.output, step=args.step)
+    except ValueError as e:
+      raise InputError(args.checkpoint, str(e)) from None
+    size = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(args.output)
+               for f in fs)
+    print(f"wrote the train state of step {s} to {args.output} ({size / 2**20:.2f} MiB); "
+          f"resume it anywhere with --cfg.train.resume_from={args.output}")
+    return 0
   model = inference.load_model(args.checkpoint, step=args.step)
   card = {}
   if args.card:
@@ -967,6 +981,10 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("-o", "--output", required=True, help="output folder")
   p.add_argument("--card", default=None, help="JSON file with the data card")
   p.add_argument("--step", type=int, default=None)
+  p.add_argument("--state", action="store_true", help="write the whole train state (params, "
+                 "batch statistics, optimizer state; the latest checkpoint unless --step) as a "
+                 "checkpoints folder that --cfg.train.resume_from continues from, e.g. on "
+                 "another machine (commit it to carry a run)")
   p.set_defaults(run=cmd_export_model)
 
   p = sub.add_parser("tune", parents=[common], help="grid-search soft-NMS σ and threshold, the "

@@ -292,7 +292,11 @@ def test_stop_resume_from_a_carried_folder_and_warm_start(tiny, tmp_path):
   assert step == 1
   # The checkpoints travel (as a folder committed to a repository) and the run goes on on
   # "another machine": a fresh workdir that resumes from them.
-  shutil.copytree(tmp_path / "a" / "checkpoints", tmp_path / "carried")
+  from jaxskel import cli
+
+  assert cli.main(["export-model", str(tmp_path / "a"), "-o", str(tmp_path / "carried"),
+                   "--state"]) == 0
+  assert os.listdir(tmp_path / "carried") == ["1"]
   on = config.load_config(f"{CPU}:runlocal", _overrides(
       tiny, **common, **{"train.resume_from": str(tmp_path / "carried")}))
   summary = train.fit(on, str(tmp_path / "b"), **quiet)
@@ -301,8 +305,7 @@ def test_stop_resume_from_a_carried_folder_and_warm_start(tiny, tmp_path):
   assert step == 3 and int(got.step) == 3
   assert any(not np.allclose(np.asarray(x), np.asarray(y)) for x, y in zip(
       jax.tree_util.tree_leaves(got.params), jax.tree_util.tree_leaves(first.params)))
-  assert sorted(os.listdir(tmp_path / "carried")) == sorted(
-      os.listdir(tmp_path / "a" / "checkpoints"))  # the carried folder is read, not changed
+  assert os.listdir(tmp_path / "carried") == ["1"]  # the carried folder is read, not changed
   # Warm start: a new run from an exported model starts at its parameters.
   from jaxskel import inference
 
