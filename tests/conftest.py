@@ -55,6 +55,13 @@ def train_artist() -> Path:
   return TRAIN_ARTIST
 
 
+@pytest.fixture
+def train_artist_or_none() -> Path | None:
+  """The train-artist folder, or None where ../shared is absent (tests that use it when it is
+  there and run on generated data alone otherwise)."""
+  return TRAIN_ARTIST if (TRAIN_ARTIST / "converted").is_dir() else None
+
+
 def train_artist_params():
   """Parametrisation over the train-artist characters; one skipping case when the data is absent."""
   return sorted(TRAIN_ARTIST_ORIGINALS) or ["<train-artist absent>"]
