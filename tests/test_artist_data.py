@@ -18,7 +18,8 @@ from jaxskel.data import dataset
 from jaxskel.errors import JaxskelError
 from jaxskel.io import rig as rig_lib
 from jaxskel.io.rig import Skeleton
-from tests.train_fixtures import RESOLUTION, build_tiny
+from tests.test_train import overrides
+from tests.train_fixtures import build_tiny
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CPU = os.path.join(ROOT, "experiments", "configs", "cpu.py")
@@ -265,12 +266,7 @@ def tiny(tmp_path_factory):
 
 
 def _overrides(data_dir, **extra):
-  base = {"data.dir": data_dir, "model.grid": RESOLUTION, "model.encoder_features": (4, 6, 8),
-          "model.stem_features": 4, "data.batch_size": 2, "data.num_threads": 1,
-          "train.log_every": 1, "optim.warmup_steps": 0, "optim.schedule": "constant",
-          "data.build_procedural": 0, "train.val_skeletons": 0}
-  base.update(extra)
-  return [f"--cfg.{k}={v!r}" for k, v in base.items()]
+  return overrides(data_dir, **{"train.val_skeletons": 0, **extra})
 
 
 def _state(workdir, cfg):

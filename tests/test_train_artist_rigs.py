@@ -27,6 +27,7 @@ from scipy.spatial import cKDTree
 
 from tests.conftest import TRAIN_ARTIST, TRAIN_ARTIST_ORIGINALS, train_artist_params
 from jaxskel import cli
+from tests.test_real_dev_rigs import _assert_same_rig  # one comparison for both folders
 from jaxskel.io import gltf, meshes, rig
 
 # Conversions that are themselves wrong and so are not compared (name -> reason); see
@@ -60,16 +61,6 @@ def _reference(name, full=False):
 def _check(name):
   if name in EXCLUDED:
     pytest.skip(f"{name}: reference conversion not used: {EXCLUDED[name]}")
-
-
-def _assert_same_rig(got: rig.Rig, ref: rig.Rig, diag: float):
-  gs, rs = got.skeleton, ref.skeleton
-  assert sorted(gs.names) == sorted(rs.names)
-  for j, n in enumerate(gs.names):
-    k = rs.index(n)
-    assert np.linalg.norm(gs.joints[j] - rs.joints[k]) <= 1e-4 * diag, n
-    gp, rp = gs.parents[j], rs.parents[k]
-    assert (gs.names[gp] if gp >= 0 else None) == (rs.names[rp] if rp >= 0 else None), n
 
 
 def _assert_same_skin(vertices, got: rig.Rig, obj, ref: rig.Rig, diag: float):

@@ -1247,6 +1247,19 @@ def _leg_params(b: _Builder, t: float, human: bool, hip_y: float, hip_x: float) 
               foot_w=0.035 * t ** 0.5, muscle=b.chance(0.6))
 
 
+def _foot(b: _Builder, an: int, toe: int, ax: float, foot_h: float, fl: float, P: dict) -> None:
+  """A foot: heel to the ball (on the ankle or floating foot joint), then the toes."""
+  b.ell(an, (ax, foot_h * 0.55, fl * 0.12), (P["foot_w"], foot_h * 0.55, fl * 0.45))
+  tip = (ax, foot_h * 0.45, fl * 0.85)
+  te = b.end("toe_end", toe, tip)
+  if te is None:
+    b.cone(toe, b.L(toe), tip, foot_h * 0.5, foot_h * 0.42)
+    b._touch(toe, foot_h * 0.5)
+  else:
+    b.bone(toe, te, foot_h * 0.5, foot_h * 0.42)
+  b.ell(toe, (ax, foot_h * 0.45, fl * 0.68), (P["foot_w"] * 1.05, foot_h * 0.45, fl * 0.2))
+
+
 def _leg(b: _Builder, hips: int, P: dict) -> None:
   hx, hy, fl = P["hip_x"], P["hip_y"], P["foot_len"]
   ax = hx + P["splay"]
@@ -1255,15 +1268,7 @@ def _leg(b: _Builder, hips: int, P: dict) -> None:
     an = b.joint("foot", hips, (ax, foot_h * 0.6, fl * 0.1))
     toe = b.joint("toe", an, (ax, foot_h * 0.55, fl * 0.55))
     b._touch(an, foot_h * 0.5)
-    b.ell(an, (ax, foot_h * 0.55, fl * 0.12), (P["foot_w"], foot_h * 0.55, fl * 0.45))
-    tip = (ax, foot_h * 0.45, fl * 0.85)
-    te = b.end("toe_end", toe, tip)
-    if te is None:
-      b.cone(toe, b.L(toe), tip, foot_h * 0.5, foot_h * 0.42)
-      b._touch(toe, foot_h * 0.5)
-    else:
-      b.bone(toe, te, foot_h * 0.5, foot_h * 0.42)
-    b.ell(toe, (ax, foot_h * 0.45, fl * 0.68), (P["foot_w"] * 1.05, foot_h * 0.45, fl * 0.2))
+    _foot(b, an, toe, ax, foot_h, fl, P)
     return
   hip = b.joint("hip", hips, (hx, hy, 0.0))
   b.bone(hips, hip, P["rt"] * 0.9, P["rt"])
@@ -1292,16 +1297,7 @@ def _leg(b: _Builder, hips: int, P: dict) -> None:
               P["rt"] * 1.12, P["rt"] * 1.1)
     b.ell_seg(kn, b.L(kn) + (0, -0.04, -0.012), b.L(kn) + (0, -0.18, -0.01),
               P["rk"] * 1.15, P["rk"] * 1.2)
-  # foot: heel to the ball, then the toes
-  b.ell(an, (ax, foot_h * 0.55, fl * 0.12), (P["foot_w"], foot_h * 0.55, fl * 0.45))
-  tip = (ax, foot_h * 0.45, fl * 0.85)
-  te = b.end("toe_end", toe, tip)
-  if te is None:
-    b.cone(toe, b.L(toe), tip, foot_h * 0.5, foot_h * 0.42)
-    b._touch(toe, foot_h * 0.5)
-  else:
-    b.bone(toe, te, foot_h * 0.5, foot_h * 0.42)
-  b.ell(toe, (ax, foot_h * 0.45, fl * 0.68), (P["foot_w"] * 1.05, foot_h * 0.45, fl * 0.2))
+  _foot(b, an, toe, ax, foot_h, fl, P)
 
 
 def _tail_params(b: _Builder, *, n: tuple[int, int], length: tuple[float, float], r0: float,
@@ -2394,9 +2390,8 @@ _TYPICAL_SIZE = {"humanoid": 1.75, "biped": 1.2, "quadruped": 1.2, "bird": 0.5, 
                  "snake": 1.5, "insect": 0.2, "fantasy": 2.0, "robot": 1.5, "blob": 0.8}
 
 
-def _pack(b: _Builder, cfg: ProceduralConfig) -> tuple[_Parts, float]:
-  """Packs the implicit parts, thickening those thinner than `min_radius_cells` grid cells;
-  returns the parts and the grid spacing."""
+def raw_parts(b: _Builder, blend: float) -> _Parts:
+  """The builder's implicit parts as arrays, unit sizes, not thickened."""
   C, E = len(b.cones), len(b.ells)
   ca = np.array([c[1] for c in b.cones]).reshape(C, 3)
   cb = np.array([c[2] for c in b.cones]).reshape(C, 3)
@@ -2406,7 +2401,16 @@ def _pack(b: _Builder, cfg: ProceduralConfig) -> tuple[_Parts, float]:
   eR = np.array([e[2] for e in b.ells]).reshape(E, 3, 3)
   er = np.array([e[3] for e in b.ells]).reshape(E, 3)
   owner = np.array([c[0] for c in b.cones] + [e[0] for e in b.ells], np.int64)
-  probe = _Parts(ca, cb, cra, crb, ec, eR, er, owner, np.ones(C + E), cfg.blend)
+  return _Parts(ca, cb, cra, crb, ec, eR, er, owner, np.ones(C + E), blend)
+
+
+def _pack(b: _Builder, cfg: ProceduralConfig) -> tuple[_Parts, float]:
+  """Packs the implicit parts, thickening those thinner than `min_radius_cells` grid cells;
+  returns the parts and the grid spacing."""
+  C, E = len(b.cones), len(b.ells)
+  probe = raw_parts(b, cfg.blend)
+  ca, cb, cra, crb, ec, eR, er, owner = (probe.ca, probe.cb, probe.cra, probe.crb, probe.ec,
+                                         probe.eR, probe.er, probe.owner)
   lo, hi = probe.bounds()
   h = float(np.max(hi - lo)) / cfg.resolution
   rmin = cfg.min_radius_cells * h

@@ -83,19 +83,9 @@ def _P():
 
 def current_parts(b):
   """The implicit parts built so far, in world coordinates (not thickened)."""
-  P = _P()
-  C, E = len(b.cones), len(b.ells)
-  if C + E == 0:
+  if len(b.cones) + len(b.ells) == 0:
     return None
-  ca = np.array([c[1] for c in b.cones]).reshape(C, 3)
-  cb = np.array([c[2] for c in b.cones]).reshape(C, 3)
-  cra = np.array([c[3] for c in b.cones], np.float64)
-  crb = np.array([c[4] for c in b.cones], np.float64)
-  ec = np.array([e[1] for e in b.ells]).reshape(E, 3)
-  eR = np.array([e[2] for e in b.ells]).reshape(E, 3, 3)
-  er = np.array([e[3] for e in b.ells]).reshape(E, 3)
-  owner = np.array([c[0] for c in b.cones] + [e[0] for e in b.ells], np.int64)
-  return P._Parts(ca, cb, cra, crb, ec, eR, er, owner, np.ones(C + E), b.cfg.blend)
+  return _P().raw_parts(b, b.cfg.blend)
 
 
 def clear_of_body(b, pts_local, margin: float, push, step: float = 0.01,
