@@ -646,8 +646,12 @@ def test_failed_write_leaves_nothing_behind(tmp_path, capsule, monkeypatch, kind
     else:
       # The data is in the temporary file when fsync fails: a failure midway through the write.
       patch.setattr(atomic.os, "fsync", failing_fsync)
-    with pytest.raises(OSError, match="No space left"):
+    # A write failure is the project's one-line error naming the output (the library raises
+    # InputError for its own temporary file's failures; anything else stays an OSError).
+    with pytest.raises((OSError, InputError), match="No space left") as info:
       write()
+    if kind != "glb-encoder":
+      assert isinstance(info.value, InputError) and str(path) in str(info.value)
   if kind != "glb-encoder":
     assert seen and seen[0] > 0  # there really was a partial file on disk
   assert sorted(os.listdir(tmp_path)) == [path.name]
