@@ -77,9 +77,15 @@ def edge_costs(joints: np.ndarray, bone_prob: np.ndarray, inside: np.ndarray, *,
 
 
 def symmetrize_costs(cost: np.ndarray, mirror: np.ndarray) -> np.ndarray:
-  """Averages cost[i, j] with cost[mirror[i], mirror[j]] (mirror[i] = i on the plane)."""
-  m = np.where(np.asarray(mirror) >= 0, mirror, np.arange(len(mirror)))
-  return (cost + cost[np.ix_(m, m)]) / 2
+  """Averages cost[i, j] with cost[mirror[i], mirror[j]] where both joints have a partner
+  (mirror[i] = i on the plane).  An edge at a joint without one (-1: off the plane, its
+  reflection matched no joint) keeps its own cost: averaged with the edge to the other end's
+  partner, a one-sided hand joint was exactly as close to the far shoulder as to its own, and
+  the tie sent a bone across the body."""
+  mirror = np.asarray(mirror)
+  m = np.where(mirror >= 0, mirror, np.arange(len(mirror)))
+  paired = mirror >= 0
+  return np.where(paired[:, None] & paired[None, :], (cost + cost[np.ix_(m, m)]) / 2, cost)
 
 
 def prim(cost: np.ndarray, root: int) -> np.ndarray:

@@ -111,3 +111,18 @@ def test_mirrored_joints_get_mirrored_bones():
   for c, p in enumerate(parents):
     if p >= 0:
       assert parents[mirror[c]] == mirror[p]
+
+
+def test_a_joint_without_a_partner_keeps_its_own_edge_costs():
+  """Shoulders paired across the plane, one hand joint on the right whose reflection matched
+  nothing (-1): it must hang from the right shoulder.  Averaging its edges with the mirror
+  image's made the far shoulder exactly as cheap, and the tie sent a bone across the body."""
+  # 0: spine (on the plane), 1: left shoulder, 2: right shoulder, 3: right hand (unpaired)
+  cost = np.array([[0, 1, 1, 9], [1, 0, 2, 50], [1, 2, 0, 3], [9, 50, 3, 0.]])
+  mirror = np.array([0, 2, 1, -1])
+  sym = skeleton.symmetrize_costs(cost, mirror)
+  np.testing.assert_allclose(sym, sym.T)
+  assert sym[3, 2] == 3 and sym[3, 1] == 50 and sym[3, 0] == 9  # kept: 3 has no partner
+  assert sym[0, 1] == sym[0, 2] == 1
+  parents = skeleton.prim(sym, 0)
+  assert parents.tolist() == [-1, 0, 0, 2]
