@@ -69,3 +69,39 @@ def test_readme_main_command_writes_a_valid_plausible_rig(tmp_path, monkeypatch,
   lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
   assert np.all(sk.joints >= lo - 0.02 * (hi - lo).max())
   assert np.all(sk.joints <= hi + 0.02 * (hi - lo).max())
+
+
+# Validation characters the shipped model never trained on: procedural ones (seeds of the
+# procedural dataset's validation split, regenerated) and, where ../shared is present, the
+# train-artist validation split (rigs of templates held out of training).
+GRANULARITY_SEEDS = (0, 128, 137)
+ARTIST_VAL = ("quaternius_AnimMonster_Bat", "quaternius_FishPack_Fish3",
+              "quaternius_Platformer_Bee", "quaternius_Man_Adventurer")
+GRANULARITIES = (0.0, 0.01, 0.03, 0.1, 0.3, 1.0)
+
+
+def test_the_granularity_input_coarsens_the_skeleton(train_artist_or_none):
+  """The control input is alive: on validation characters the mean joint count falls as the
+  granularity grows, by at least 2× across [0, 1] (issue 14; the previous model gave the same
+  skeleton at every value)."""
+  import warnings
+
+  from jaxskel.data import procedural
+
+  model = jsk.load_model(jsk.default_model_path())
+  meshes = [procedural.generate(s).mesh for s in GRANULARITY_SEEDS]
+  if train_artist_or_none is not None:
+    meshes += [jsk.load_mesh(train_artist_or_none / "converted" / f"{n}.obj")
+               for n in ARTIST_VAL]
+  counts = []
+  for mesh in meshes:
+    pred, row = None, []
+    for g in GRANULARITIES:
+      with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        pred = jsk.predict(mesh, model=model, control=g, reuse=pred)
+      row.append(pred.skeleton.num_joints)
+    counts.append(row)
+  mean = np.mean(counts, axis=0)
+  assert mean[0] >= 2 * mean[-1], (mean, counts)
+  assert np.all(np.diff(mean) <= 1.0), (mean, counts)  # falls (up to one joint of noise)
