@@ -11,11 +11,15 @@ character (`predict(..., reuse=)`).
 from __future__ import annotations
 
 import argparse
-import warnings
+import os
+import sys
 
 import numpy as np
 
-from jaxskel import inference, tune
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from report import granularity_curve  # noqa: E402  (the report's curve, per character)
+
+from jaxskel import inference, tune  # noqa: E402
 
 GRANULARITIES = (0.0, 0.005, 0.01, 0.02, 0.05, 0.1, 0.3, 1.0)
 
@@ -28,19 +32,15 @@ def main(argv=None):
   args = p.parse_args(argv)
   path = inference.default_model_path() if args.model == "default" else args.model
   model = inference.load_model(path)
-  rows = []
+  chars = [c for folder in args.folders.split(",")
+           for c in tune.characters_in(folder, limit=args.limit)]
+  rows = granularity_curve(chars, model, GRANULARITIES)
   print("granularities", *GRANULARITIES)
-  for folder in args.folders.split(","):
-    for name, mesh, ref in tune.characters_in(folder, limit=args.limit):
-      pred, row = None, []
-      for g in GRANULARITIES:
-        with warnings.catch_warnings():
-          warnings.simplefilter("ignore")
-          pred = inference.predict(mesh, model=model, control=g, reuse=pred)
-        row.append(pred.skeleton.num_joints)
-      rows.append(row)
-      print(name, ref.num_joints, row, flush=True)
-  print("mean", np.mean(rows, axis=0).round(1))
+  table = []
+  for name, _, ref in chars:
+    table.append([r["joints"] for r in rows if r["name"] == name])
+    print(name, ref.num_joints, table[-1], flush=True)
+  print("mean", np.mean(table, axis=0).round(1))
 
 
 if __name__ == "__main__":

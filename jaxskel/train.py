@@ -384,7 +384,7 @@ def train_dataset(cfg: ExperimentConfig):
   if len(source) < cfg.data.batch_size:
     raise JaxskelError(f"{cfg.data.dir}: {len(source)} training records, fewer than one batch "
                        f"of {cfg.data.batch_size}")
-  weights = sampling_weights(source, cfg.data, num_dirs=len(data_dirs(cfg)))
+  weights = sampling_weights(source, cfg.data)
   base = grain.MapDataset.source(source)
   if weights is not None:
     order = weighted_epoch(weights, seed=cfg.train.seed)
@@ -396,7 +396,7 @@ def train_dataset(cfg: ExperimentConfig):
   return ds.batch(cfg.data.batch_size, drop_remainder=True), source
 
 
-def sampling_weights(source, cfg: DataConfig, *, num_dirs: int = 1) -> np.ndarray | None:
+def sampling_weights(source, cfg: DataConfig) -> np.ndarray | None:
   """Per-record draw weights of the training stream (None: uniform): template balancing
   (``balance_power``) times the datasets' shares (``dir_weights``), each dataset's weights
   summing to its share."""

@@ -30,10 +30,6 @@ from jaxskel import cli
 from tests.test_real_dev_rigs import _assert_same_rig  # one comparison for both folders
 from jaxskel.io import gltf, meshes, rig
 
-# Conversions that are themselves wrong and so are not compared (name -> reason); see
-# /tmp/s6/conversion_discrepancies.md of the session that wrote this file.  None so far.
-EXCLUDED: dict[str, str] = {}
-
 # One of each kind of file: Draco-compressed, multi-skin (per-part IBMs), FBX2glTF bind-shape with
 # a prop on a bone, KayKit (control-* / ...IK helpers), unweighted vertices, Kenney (two skins).
 CLI_CASES = ["quaternius_Space_Mech_BarbaraTheBee", "quaternius_Man_Adventurer",
@@ -58,11 +54,6 @@ def _reference(name, full=False):
   return obj, diag, rig.read_rig_info(path, num_vertices=len(obj.vertices))
 
 
-def _check(name):
-  if name in EXCLUDED:
-    pytest.skip(f"{name}: reference conversion not used: {EXCLUDED[name]}")
-
-
 def _assert_same_skin(vertices, got: rig.Rig, obj, ref: rig.Rig, diag: float):
   """Same welded surface (a unique partner within 1e-5 of the diagonal for every vertex) and the
   same weights in the reference's joint order (the reference rounds them to 4 decimals)."""
@@ -80,7 +71,6 @@ def _assert_same_skin(vertices, got: rig.Rig, obj, ref: rig.Rig, diag: float):
 @pytest.mark.parametrize("name", train_artist_params())
 @pytest.mark.parametrize("clean", [True, False])
 def test_import_matches_conversion(train_artist, name, clean):
-  _check(name)
   mesh, got, _ = gltf.import_rig(train_artist / "originals" / TRAIN_ARTIST_ORIGINALS[name],
                                  clean=clean)
   obj, diag, ref = _reference(name, full=not clean)
@@ -90,7 +80,6 @@ def test_import_matches_conversion(train_artist, name, clean):
 
 @pytest.mark.parametrize("name", CLI_CASES)
 def test_cli_convert_reproduces_conversion(train_artist, name, tmp_path):
-  _check(name)
   out_obj, out_rig = tmp_path / f"{name}.obj", tmp_path / f"{name}_rig.txt"
   code = cli.main(["convert", str(train_artist / "originals" / TRAIN_ARTIST_ORIGINALS[name]),
                    "--mesh-out", str(out_obj), "--rig-out", str(out_rig), "--clean"])
@@ -103,10 +92,8 @@ def test_cli_convert_reproduces_conversion(train_artist, name, tmp_path):
   assert sorted(p.name for p in tmp_path.iterdir()) == sorted([out_obj.name, out_rig.name])
 
 
-def test_every_character_is_covered():
+def test_every_character_is_covered(train_artist):
   """The README's table and the converted folder agree (no character silently untested)."""
-  if not (TRAIN_ARTIST / "converted").is_dir():
-    pytest.skip(f"train-artist data not found at {TRAIN_ARTIST} (the ../shared folder is absent)")
-  objs = sorted(p.stem for p in (TRAIN_ARTIST / "converted").glob("*.obj"))
+  objs = sorted(p.stem for p in (train_artist / "converted").glob("*.obj"))
   assert objs == sorted(TRAIN_ARTIST_ORIGINALS)
   assert set(CLI_CASES) <= set(objs)

@@ -158,14 +158,14 @@ def folder_items(directory: str | os.PathLike, source: str = "folder", *,
   return items
 
 
-def _rig_joint_names(path: str) -> list[str]:
-  """The joint names of a rig_info file ('joints NAME x y z' lines), [] when unreadable."""
+def _rig_joint_names(path: str) -> tuple[str, ...]:
+  """The joint names of a rig_info file, () when it does not read as one."""
+  from jaxskel.io import rig
+
   try:
-    with open(path, encoding="utf-8", errors="replace") as f:
-      return [line.split()[1] for line in f if line.startswith("joints ") and
-              len(line.split()) >= 2]
-  except OSError:
-    return []
+    return rig.read_rig_info(path).skeleton.names
+  except JaxskelError:
+    return ()
 
 
 def rignet_items(directory: str | os.PathLike) -> list[Item]:
@@ -268,40 +268,42 @@ def split_of(identity: str, *, seed: int, fractions=(0.8, 0.1, 0.1)) -> str:
 # ------------------------------------------------------------------------------------- records
 
 
-def bone_diameters(volume, skeleton, *, samples_per_bone: int = 16) -> np.ndarray:
-  """(bones, samples) local shape diameters at the surface voxels nearest to dense samples on
-  each bone (`skeleton.bones` order); (0, 1) when the skeleton has no bone or no surface."""
+def _surface_diameters(volume, points: np.ndarray) -> np.ndarray:
+  """The local shape diameter at the surface voxel (one that records a diameter) nearest to
+  each point (input coordinates); empty when the volume has no such voxel."""
   from scipy.spatial import cKDTree
 
   surf = np.argwhere(volume.surface & (volume.lsd > 0))
+  if len(surf) == 0:
+    return np.zeros(0)
+  _, nearest = cKDTree(surf).query(volume.input_to_index(points))
+  return volume.lsd[tuple(surf[nearest].T)]
+
+
+def bone_diameters(volume, skeleton, *, samples_per_bone: int = 16) -> np.ndarray:
+  """(bones, samples) local shape diameters at the surface voxels nearest to dense samples on
+  each bone (`skeleton.bones` order); (0, 1) when the skeleton has no bone or no surface."""
   bones = skeleton.bones
-  if len(surf) == 0 or len(bones) == 0:
+  if len(bones) == 0:
     return np.zeros((0, 1))
   p = skeleton.joints
   t = np.linspace(0, 1, samples_per_bone)[:, None, None]
   pts = (p[bones[:, 0]][None] * (1 - t) + p[bones[:, 1]][None] * t)  # S × B × 3
-  idx = volume.input_to_index(pts.reshape(-1, 3))
-  _, nearest = cKDTree(surf).query(idx)
-  values = volume.lsd[tuple(surf[nearest].T)].reshape(samples_per_bone, len(bones))
-  return values.T
+  values = _surface_diameters(volume, pts.reshape(-1, 3))
+  if values.size == 0:
+    return np.zeros((0, 1))
+  return values.reshape(samples_per_bone, len(bones)).T
 
 
 def granularity(volume, skeleton, *, percentile: float = 5.0, samples_per_bone: int = 16
                 ) -> float:
   """The paper's training-time granularity: the given percentile of the local shape diameter at
   the surface points nearest to the bones.  Bones are sampled densely; for each sample the
-  nearest surface voxel (one that records a shape diameter) gives its diameter."""
-  values = bone_diameters(volume, skeleton, samples_per_bone=samples_per_bone)
-  if values.size == 0:
-    if len(skeleton.bones) == 0 and np.any(volume.surface & (volume.lsd > 0)):
-      # One joint: the diameter at the surface nearest to it.
-      from scipy.spatial import cKDTree
-
-      surf = np.argwhere(volume.surface & (volume.lsd > 0))
-      _, k = cKDTree(surf).query(volume.input_to_index(skeleton.joints))
-      return float(np.percentile(volume.lsd[tuple(surf[k].T)], percentile))
-    return 0.0
-  return float(np.percentile(values, percentile))
+  nearest surface voxel (one that records a shape diameter) gives its diameter.  A skeleton
+  without bones: the diameter nearest to its joints."""
+  values = (bone_diameters(volume, skeleton, samples_per_bone=samples_per_bone)
+            if len(skeleton.bones) else _surface_diameters(volume, skeleton.joints))
+  return float(np.percentile(values, percentile)) if values.size else 0.0
 
 
 def encode_record(volume, skeleton, *, mirror: np.ndarray, granularity_value: float) -> bytes:
