@@ -39,7 +39,7 @@ import warnings
 import numpy as np
 
 import jaxskel as jsk
-from jaxskel import baselines, inference, metrics, skeleton, tune
+from jaxskel import baselines, inference, metrics, mst, tune
 
 COLUMNS = ("cd_joint", "cd_joint2bone", "mr_pred", "mr_ref", "cd_bone2bone", "iou",
            "precision", "recall")
@@ -53,7 +53,7 @@ def run_methods(chars, model, methods, control):
   out = {m: [] for m in methods}
   seconds = {m: 0.0 for m in methods}
   base = inference.model_config(model)
-  eucl = dataclasses.replace(base, mst=skeleton.MSTConfig(cost="euclidean"))
+  eucl = dataclasses.replace(base, mst=mst.MSTConfig(cost="euclidean"))
   for name, mesh, ref in chars:
     diam = metrics.local_shape_diameter(mesh, ref)
     pred = None

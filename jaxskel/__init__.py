@@ -42,7 +42,7 @@ _LAZY = {
     "skeleton_from_maps": ("jaxskel.inference", "skeleton_from_maps"),
     "NMSConfig": ("jaxskel.nms", "NMSConfig"),
     "soft_nms": ("jaxskel.nms", "soft_nms_jit"),
-    "MSTConfig": ("jaxskel.skeleton", "MSTConfig"),
+    "MSTConfig": ("jaxskel.mst", "MSTConfig"),
     "evaluate": ("jaxskel.metrics", "evaluate"),
     "mean_table": ("jaxskel.metrics", "mean_table"),
     "METRIC_COLUMNS": ("jaxskel.metrics", "COLUMNS"),

@@ -35,7 +35,7 @@ import warnings
 
 import numpy as np
 
-from jaxskel import skeleton as skeleton_lib
+from jaxskel import mst
 from jaxskel.errors import InputError, JaxskelError
 from jaxskel.io.meshes import Mesh, normalize
 from jaxskel.io.rig import Skeleton
@@ -127,7 +127,7 @@ def geometric_skeleton(mesh: Mesh, *, cfg: GeometricConfig = GeometricConfig()) 
                   "skeleton at the centroid", GeometricWarning, stacklevel=2)
     return Skeleton(centroid[None], np.array([-1]), ("root",))
   joints = transform.invert(joints)
-  root = skeleton_lib.choose_root(joints, centroid)
+  root = mst.choose_root(joints, centroid)
   parents = _orient(len(joints), edges, joints, root)
   names = tuple("root" if j == root else f"joint_{j}" for j in range(len(joints)))
   return Skeleton(joints, parents, names)
@@ -301,7 +301,7 @@ def join_components(pos: np.ndarray, edges: np.ndarray) -> np.ndarray:
     near[c, :, 1] = first
   np.fill_diagonal(dist, np.inf)
   dist = np.minimum(dist, dist.T)
-  parents = skeleton_lib.prim(dist, 0)
+  parents = mst.prim(dist, 0)
   extra = []
   for b, a in enumerate(parents):
     if a >= 0:
@@ -463,4 +463,4 @@ def _orient(n: int, bones: np.ndarray, joints: np.ndarray, root: int) -> np.ndar
   length = np.linalg.norm(joints[bones[:, 0]] - joints[bones[:, 1]], axis=1)
   cost[bones[:, 0], bones[:, 1]] = length
   cost[bones[:, 1], bones[:, 0]] = length
-  return skeleton_lib.prim(cost, root)
+  return mst.prim(cost, root)

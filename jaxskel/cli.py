@@ -545,7 +545,7 @@ def evaluation_predictor(args) -> tuple[Callable, str]:
     return geometric, args.baseline
   if args.checkpoint:
     from jaxskel import inference as predict_lib
-    from jaxskel import skeleton
+    from jaxskel import mst
 
     path = args.checkpoint
     if path == "default":
@@ -558,7 +558,7 @@ def evaluation_predictor(args) -> tuple[Callable, str]:
 
     # the model's tuned post-processing (its card), with the ablation switches on top
     cfg = dataclasses.replace(predict_lib.model_config(model),
-                              mst=skeleton.MSTConfig(cost=args.mst_cost or "bone"),
+                              mst=mst.MSTConfig(cost=args.mst_cost or "bone"),
                               use_symmetry=not args.no_symmetry)
 
     def network(name, mesh):

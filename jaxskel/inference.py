@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxskel import model as model_lib
-from jaxskel import nms, skeleton, symmetry
+from jaxskel import mst, nms, symmetry
 from jaxskel.errors import InputError, JaxskelError
 from jaxskel.io.meshes import Mesh
 from jaxskel.io.rig import Skeleton
@@ -40,7 +40,7 @@ class PredictConfig:
   control: float = DEFAULT_CONTROL
   use_symmetry: bool = True
   nms: nms.NMSConfig = nms.NMSConfig()
-  mst: skeleton.MSTConfig = skeleton.MSTConfig()
+  mst: mst.MSTConfig = mst.MSTConfig()
   symmetry_cfg: symmetry.SymmetryConfig = symmetry.SymmetryConfig()
   mirror_tolerance: float = 1.5
 
@@ -302,7 +302,7 @@ def skeleton_from_maps(joint_prob: np.ndarray, bone_prob: np.ndarray, volume, *,
   joints_vox = pos.astype(np.float64)
   mirror = pair_mirrored(joints_vox, plane_vox, cfg.mirror_tolerance)
   centroid_vox = volume.input_to_index(centroid_input[None])[0]
-  parents, root = skeleton.build_tree(joints_vox, bone_prob, volume.mask, centroid=centroid_vox,
+  parents, root = mst.build_tree(joints_vox, bone_prob, volume.mask, centroid=centroid_vox,
                                       mirror=mirror, cfg=cfg.mst,
                                       plane=None if plane_vox is None else (plane_vox.normal,
                                                                             plane_vox.offset))

@@ -263,7 +263,7 @@ def skeleton_metrics(joint_prob: np.ndarray, bone_prob: np.ndarray, example: dic
   MST, all in voxel coordinates, no symmetry step) against its reference: CD-joint and
   CD-joint2bone in % of the longest side of the shape's voxel bounding box, and the joint
   counts."""
-  from jaxskel import metrics, nms, skeleton
+  from jaxskel import metrics, mst, nms
   from jaxskel.io.rig import Skeleton
 
   nms_cfg = nms_cfg or nms.NMSConfig()
@@ -277,8 +277,8 @@ def skeleton_metrics(joint_prob: np.ndarray, bone_prob: np.ndarray, example: dic
   if len(joints) == 0:
     joints, parents = centroid[None], np.array([-1])
   else:
-    parents, _ = skeleton.build_tree(joints, np.asarray(bone_prob), mask, centroid=centroid,
-                                     cfg=mst_cfg or skeleton.MSTConfig())
+    parents, _ = mst.build_tree(joints, np.asarray(bone_prob), mask, centroid=centroid,
+                                     cfg=mst_cfg or mst.MSTConfig())
   pred = Skeleton(joints, parents, ())
   extent = float((idx.max(0) - idx.min(0) + 1).max()) if len(idx) else float(mask.shape[0])
   return {"cd_joint": 100 * metrics.cd_joint(pred, ref) / extent,

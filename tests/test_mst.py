@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
-from jaxskel import skeleton
+from jaxskel import mst
 from jaxskel.io.rig import tree_problem
 
 
@@ -35,7 +35,7 @@ def test_traversal_is_exact(seed):
   a, b = rng.uniform(0, 11, 3), rng.uniform(0, 11, 3)
   if seed % 4 == 0:
     b[1] = a[1]  # axis-aligned in one coordinate
-  got = skeleton.traverse(a, b, shape)
+  got = mst.traverse(a, b, shape)
   # Consecutive voxels are face neighbours, and the list is exactly the voxels hit.
   assert np.all(np.abs(np.diff(got, axis=0)).sum(1) == 1)
   lo = np.floor(np.minimum(a, b)).astype(int) - 1
@@ -71,10 +71,10 @@ def test_prim_is_a_minimum_over_all_trees(seed):
   cost = np.triu(c, 1) + np.triu(c, 1).T
   np.fill_diagonal(cost, np.inf)
   root = int(rng.integers(0, n))
-  parents = skeleton.prim(cost, root)
+  parents = mst.prim(cost, root)
   assert parents[root] == -1 and tree_problem(parents, n) == ""
   best = min(sum(cost[u, v] for u, v in edges) for edges in all_trees(n))
-  assert skeleton.tree_cost(parents, cost) == pytest.approx(best)
+  assert mst.tree_cost(parents, cost) == pytest.approx(best)
 
 
 def test_bone_probabilities_and_outside_cost_choose_the_bones():
@@ -85,16 +85,16 @@ def test_bone_probabilities_and_outside_cost_choose_the_bones():
   inside = np.zeros(shape, bool)
   inside[3:28, 3:8, 3:8] = True
   joints = np.array([[5.0, 5, 5], [15, 5, 5], [25, 5, 5], [15, 5, 7]])
-  parents, root = skeleton.build_tree(joints, prob, inside, centroid=np.array([15.0, 5, 5]))
+  parents, root = mst.build_tree(joints, prob, inside, centroid=np.array([15.0, 5, 5]))
   assert root == 1
   assert parents.tolist() == [1, -1, 1, 1]
   # A joint outside the shape pays the outside cost; the Euclidean ablation ignores P_bone.
-  c = skeleton.edge_costs(joints, prob, inside)
+  c = mst.edge_costs(joints, prob, inside)
   inside2 = inside.copy()
   inside2[15, 5, 6:8] = False
-  c2 = skeleton.edge_costs(joints, prob, inside2)
+  c2 = mst.edge_costs(joints, prob, inside2)
   assert c2[1, 3] - c[1, 3] == pytest.approx(2e5)
-  e = skeleton.edge_costs(joints, prob, inside, cfg=skeleton.MSTConfig(cost="euclidean"))
+  e = mst.edge_costs(joints, prob, inside, cfg=mst.MSTConfig(cost="euclidean"))
   assert e[0, 2] == pytest.approx(20)
 
 
@@ -106,7 +106,7 @@ def test_mirrored_joints_get_mirrored_bones():
   inside = np.ones(shape, bool)
   joints = np.array([[10.0, 10, 2], [6, 14, 2], [14, 14, 2], [3, 5, 2], [17, 5, 2]])
   mirror = np.array([0, 2, 1, 4, 3])
-  parents, _ = skeleton.build_tree(joints, prob, inside, centroid=np.array([10.0, 10, 2]),
+  parents, _ = mst.build_tree(joints, prob, inside, centroid=np.array([10.0, 10, 2]),
                                    mirror=mirror)
   for c, p in enumerate(parents):
     if p >= 0:
@@ -120,9 +120,9 @@ def test_a_joint_without_a_partner_keeps_its_own_edge_costs():
   # 0: spine (on the plane), 1: left shoulder, 2: right shoulder, 3: right hand (unpaired)
   cost = np.array([[0, 1, 1, 9], [1, 0, 2, 50], [1, 2, 0, 3], [9, 50, 3, 0.]])
   mirror = np.array([0, 2, 1, -1])
-  sym = skeleton.symmetrize_costs(cost, mirror)
+  sym = mst.symmetrize_costs(cost, mirror)
   np.testing.assert_allclose(sym, sym.T)
   assert sym[3, 2] == 3 and sym[3, 1] == 50 and sym[3, 0] == 9  # kept: 3 has no partner
   assert sym[0, 1] == sym[0, 2] == 1
-  parents = skeleton.prim(sym, 0)
+  parents = mst.prim(sym, 0)
   assert parents.tolist() == [-1, 0, 0, 2]
