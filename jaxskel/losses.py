@@ -10,22 +10,14 @@ voxels on or inside the surface), joint and bone terms are added, every module's
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Sequence
 
 import jax
 import jax.numpy as jnp
 
+from jaxskel.experiment import LossConfig  # noqa: F401  (re-exported)
+
 Array = jax.Array
-
-
-@dataclasses.dataclass(frozen=True)
-class LossConfig:
-  """joint_weight / bone_weight: weights of the two terms; module_weights: None = all 1."""
-
-  joint_weight: float = 1.0
-  bone_weight: float = 1.0
-  module_weights: tuple[float, ...] | None = None
 
 
 def bce_with_logits(logits: Array, targets: Array) -> Array:

@@ -23,8 +23,6 @@ and batch statistics are pytrees, the dropout key is an argument, and the functi
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 from typing import Any, Sequence
 
 import flax.linen as nn
@@ -32,91 +30,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxskel.experiment import CONV_IMPLS, ModelConfig  # noqa: F401  (re-exported)
+
 Array = jax.Array
-
-
-@dataclasses.dataclass(frozen=True)
-class ModelConfig:
-  """Hyper-parameters of the network (defaults: the paper's).
-
-  grid: input resolution (divisible by 8: three stride-2 levels).
-  num_modules: hourglass modules in the stack (1–4).
-  stem_features / encoder_features / control_features: widths (8; 16, 24, 36; 4).
-  head_features: width of the prediction branches (4).
-  dropout: dropout rate in the heads (0.2).
-  stacking: "previous" (paper: module k refines module k-1) or "refine_first" (authors' code:
-    every later module refines module 1's maps).
-  control: how the granularity scalar becomes the control map: "dense" (a learned linear map to
-    the full bottleneck map, position dependent) or "tile" (a learned 4-vector tiled over space).
-  use_control: False removes the granularity input (the paper's "no control" ablation).
-  control_encoding: how the granularity value g enters the network: "raw" (g itself, as the
-    paper's code) or "log" (standardised log, clipped: ``clip((log(max(g, 1e-4)) −
-    control_log_mean) / control_log_std, ±control_clip)``).  Raw values span 0.004–0.07 in the
-    training data, too narrow a range for the dense layer to pick up in a short run: the model
-    trained that way ignored its control.  control_log_mean / control_log_std: the training
-    data's statistics of log g (set by the preset from a built dataset, `jaxskel data stats`).
-  control_film: also condition every decoder level and the heads' input on the encoded
-    granularity by FiLM (``x · (1 + γ(z)) + β(z)``, per channel, γ and β linear in z and
-    initialised at zero, so a warm-started network starts out unchanged).  The paper's
-    network sees the granularity only at the bottleneck; FiLM gives it a direct path to the
-    fine levels where joints of thin parts appear or vanish.
-  in_channels: input channels (5: sdf, k1, k2, lsd, density; fewer for channel ablations).
-  conv_impl: convolution formulation, see `jaxskel.model.conv3d` ("auto": "wide_out" on the CPU,
-    "xla" (lax's own 3D conv, cuDNN on a GPU) elsewhere; every choice shares one parameter tree).
-  dtype: computation dtype ("float32" or "bfloat16"); parameters stay float32.
-  bn_momentum / bn_epsilon: BatchNorm running-average momentum and epsilon.
-  """
-
-  grid: int = 88
-  num_modules: int = 4
-  stem_features: int = 8
-  encoder_features: tuple[int, int, int] = (16, 24, 36)
-  control_features: int = 4
-  head_features: int = 4
-  dropout: float = 0.2
-  stacking: str = "previous"
-  control: str = "dense"
-  use_control: bool = True
-  control_encoding: str = "raw"
-  control_log_mean: float = 0.0
-  control_log_std: float = 1.0
-  control_clip: float = 3.0
-  control_film: bool = False
-  in_channels: int = 5
-  conv_impl: str = "auto"
-  dtype: str = "float32"
-  bn_momentum: float = 0.9
-  bn_epsilon: float = 1e-5
-
-  def __post_init__(self):
-    if self.grid % 8:
-      raise ValueError(f"model grid {self.grid} is not divisible by 8")
-    if not 1 <= self.num_modules <= 8:
-      raise ValueError(f"num_modules {self.num_modules} outside 1..8")
-    if self.stacking not in ("previous", "refine_first"):
-      raise ValueError(f"stacking {self.stacking!r}: use 'previous' or 'refine_first'")
-    if self.control not in ("dense", "tile"):
-      raise ValueError(f"control {self.control!r}: use 'dense' or 'tile'")
-    if self.conv_impl not in CONV_IMPLS:
-      raise ValueError(f"conv_impl {self.conv_impl!r}: use one of {CONV_IMPLS}")
-    if self.control_encoding not in ("raw", "log"):
-      raise ValueError(f"control_encoding {self.control_encoding!r}: use 'raw' or 'log'")
-    if not self.control_log_std > 0 or not self.control_clip > 0:
-      raise ValueError("control_log_std and control_clip must be > 0")
-
-
-CONV_IMPLS = ("auto", "xla", "slices", "slices_cat", "slices_out", "wide_out", "im2col")
-
-# What "auto" resolves to, per JAX backend (see BUILD_NOTES.md, "CPU speed"): on a GPU/TPU the
-# plain convolution goes to cuDNN / the TPU's conv unit, which no reformulation beats.
-AUTO_IMPL = {"cpu": "wide_out"}
-
-
-def resolve_impl(impl: str) -> str:
-  """The concrete formulation for `impl` on the default backend ("auto" → `AUTO_IMPL`)."""
-  if impl == "auto":
-    return AUTO_IMPL.get(jax.default_backend(), "xla")
-  return impl
 
 
 # CPU runtime settings (XLA flags, glibc malloc) live in `jaxskel.runtime`, which imports no jax
@@ -127,195 +43,9 @@ from jaxskel.runtime import (CPU_GLIBC_TUNABLES, CPU_XLA_FLAGS, configure_cpu,  
 
 # ------------------------------------------------------------------------------ convolutions
 
-
-def conv3d(x: Array, kernel: Array, *, stride: int = 1, padding: str = "SAME",
-           impl: str = "xla", preferred_element_type=None) -> Array:
-  """3D convolution, channels-last: x (B, X, Y, Z, Cin), kernel (kx, ky, kz, Cin, Cout).
-
-  Formulations (all compute the same function; tests check them against "xla"):
-    "xla":        lax.conv_general_dilated on the 5-D tensors.
-    "slices":     a sum over the kx kernel planes of 2D convolutions over (y, z) on x-slices.
-    "slices_cat": the kx shifted x-slices stacked on the channel axis (kx·Cin channels), one 2D
-                  convolution over (y, z) with batch = x-slices.
-    "slices_out": one 2D convolution over (y, z) of the unshifted x-slices with the kx kernel
-                  planes stacked on the *output* axis (Cin → kx·Cout), then a shifted sum over x
-                  (fuses with what follows: BN, ReLU).  No input copy at all.
-    "wide_out":   the volume as one x × (y·z) image: a (kx, kz) 2D convolution with the ky
-                  taps stacked on the output axis, then a shifted sum over y
-                  (`_conv3d_wide_out`; the CPU default: its wide rows let YNNPACK use every core).
-    "im2col":     patches gathered per output voxel, then one matrix multiply.
-    "auto":       per backend (`AUTO_IMPL`; "xla" off the CPU).
-  Every formulation except "xla" also turns a kernel equal to its stride (the 2³/2 convs) into
-  a space-to-depth reshape + one matrix multiply, and a 1³ kernel into a matrix multiply.
-  preferred_element_type: accumulation dtype (float32 for bfloat16 inputs).
-  """
-  impl = resolve_impl(impl)
-  pet = dict(preferred_element_type=preferred_element_type)
-  if impl == "xla":
-    return jax.lax.conv_general_dilated(
-        x, kernel, window_strides=(stride,) * 3, padding=padding,
-        dimension_numbers=("NDHWC", "DHWIO", "NDHWC"), **pet)
-  kx, ky, kz, cin, cout = kernel.shape
-  b = x.shape[0]
-  if kx == ky == kz == 1 and stride == 1:
-    return jnp.matmul(x, kernel.reshape(cin, cout), **pet)
-  if (kx == ky == kz == stride and all(n % stride == 0 for n in x.shape[1:4])):
-    # Non-overlapping windows: SAME and VALID both pad nothing.  Space-to-depth + matmul.
-    s = stride
-    _, nx, ny, nz, _ = x.shape
-    p = x.reshape(b, nx // s, s, ny // s, s, nz // s, s, cin).transpose(0, 1, 3, 5, 2, 4, 6, 7)
-    p = p.reshape(b, nx // s, ny // s, nz // s, s * s * s * cin)
-    return jnp.matmul(p, kernel.reshape(s * s * s * cin, cout), **pet)
-  if padding == "SAME":
-    pads = [_same_pad(s, k, stride) for s, k in zip(x.shape[1:4], kernel.shape[:3])]
-  else:
-    pads = [(0, 0)] * 3
-  if impl == "wide_out" and stride == 1:
-    return _conv3d_wide_out(x, kernel, pads, preferred_element_type)
-  if impl in ("slices_cat", "slices_out") and stride == 1:
-    if impl == "slices_out":
-      conv2d = lambda v, w: _conv2d_mmgrad(v, w, tuple(pads[1:]), preferred_element_type)
-    else:
-      conv2d = lambda v, w: jax.lax.conv_general_dilated(
-          v, w, window_strides=(1, 1), padding=pads[1:],
-          dimension_numbers=("NHWC", "HWIO", "NHWC"), **pet)
-    _, nx, ny, nz, _ = x.shape
-    if impl == "slices_cat":
-      xp = jnp.pad(x, ((0, 0), pads[0], (0, 0), (0, 0), (0, 0)))
-      s = jnp.concatenate([xp[:, i: i + nx] for i in range(kx)], axis=-1)
-      w = jnp.transpose(kernel, (1, 2, 0, 3, 4)).reshape(ky, kz, kx * cin, cout)
-      y = conv2d(s.reshape(b * nx, ny, nz, kx * cin), w)
-      return y.reshape(b, nx, ny, nz, cout)
-    w = jnp.transpose(kernel, (1, 2, 3, 0, 4)).reshape(ky, kz, cin, kx * cout)
-    # out[x] = sum_i y[x + i - pad_lo, ..., i, :].  The x padding goes on the (Cin-channel)
-    # input, not on the kx·Cout-channel conv output: XLA materialised that padded output as a
-    # separate copy in the full network (a quarter of the 88³ forward), while slices of the
-    # unpadded conv output fuse into the sum and its consumers.
-    if any(pads[0]):
-      x = jnp.pad(x, ((0, 0), pads[0], (0, 0), (0, 0), (0, 0)))
-    nxp = x.shape[1]
-    y = conv2d(x.reshape(b * nxp, ny, nz, cin), w).reshape(b, nxp, ny, nz, kx, cout)
-    out = y[:, 0: nx, :, :, 0]
-    for i in range(1, kx):
-      out = out + y[:, i: i + nx, :, :, i]
-    return out
-  x = jnp.pad(x, ((0, 0), *pads, (0, 0)))
-  b, nx, ny, nz, _ = x.shape
-  ox, oy, oz = ((nx - kx) // stride + 1, (ny - ky) // stride + 1, (nz - kz) // stride + 1)
-  if impl in ("slices", "slices_cat", "slices_out", "wide_out"):
-    out = None
-    for i in range(kx):
-      sl = x[:, i: i + stride * (ox - 1) + 1: stride]  # (B, ox, ny, nz, C)
-      y = jax.lax.conv_general_dilated(
-          sl.reshape(b * ox, ny, nz, cin), kernel[i], window_strides=(stride, stride),
-          padding="VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"), **pet)
-      out = y if out is None else out + y
-    return out.reshape(b, ox, oy, oz, cout)
-  if impl == "im2col":
-    cols = []
-    for i in range(kx):
-      for j in range(ky):
-        for k in range(kz):
-          cols.append(x[:, i: i + stride * (ox - 1) + 1: stride,
-                        j: j + stride * (oy - 1) + 1: stride,
-                        k: k + stride * (oz - 1) + 1: stride])
-    patches = jnp.concatenate(cols, axis=-1)  # (B, ox, oy, oz, k³·Cin), tap-major
-    return jnp.matmul(patches, kernel.reshape(kx * ky * kz * cin, cout), **pet)
-  raise ValueError(f"unknown conv impl {impl!r}")
-
-
-# See _conv3d_wide_out.  Input channels are zero-padded to a multiple of _CIN_MULTIPLE: YNNPACK's
-# 10-channel convolution (the module inputs, stem features + the two probability maps) took
-# 118 ms at 88³ against 81 ms for 12 or 16 channels (88³ forward 1.46 → 1.25 s, training step
-# unchanged).  Output channels are padded so that the 2D convolution has at least
-# _YNN_MIN_CHANNELS of them (XLA's rule for handing a convolution to YNNPACK: more than 16).
-_CIN_MULTIPLE = 4
-_YNN_MIN_CHANNELS = 17
-
-
-def _conv3d_wide_out(x, kernel, pads, preferred_element_type):
-  """Stride-1 3D convolution as one 2D convolution over an x × (y·z) image ("wide_out").
-
-  The (y, z)-padded volume (B, X, Y', Z', Cin) is, without a copy, a 2D image of X rows and
-  Y'·Z' columns.  A (kx, kz) 2D convolution over it (x padded by the convolution itself; the
-  columns VALID, the z padding inside each y-row keeping taps from crossing rows) with the ky
-  y-taps stacked on the output channels gives at column y'·Z' + z every y-tap's partial sum;
-  a shifted sum over y' finishes it.  The seam columns (z >= Z) are computed and dropped:
-  Y'·Z' / (Y·Z) - 1 = 4.6 % more products at 88³.
-
-  Why: XLA's YNNPACK convolution splits its work over threads only along wide rows (it ran
-  on one of the two cores for the 88-column, 8-channel x-slices of "slices_out" and on both
-  for rows of 16k values or more); here a row is Y'·Z'·Cin = 64,800 values at 88³.
-  """
-  b, nx, ny, nz, cin = x.shape
-  kx, ky, kz, _, cout = kernel.shape
-  (py0, py1), (pz0, pz1) = pads[1], pads[2]
-  cin_p = -(-cin // _CIN_MULTIPLE) * _CIN_MULTIPLE
-  # XLA hands a 2D convolution to YNNPACK only if its input or output has more than 16
-  # channels; the heads' 8 → 4 and 4 → 4 convolutions (12 output channels here) went to
-  # Eigen's im2col instead, 1.6–2.2× slower at 88³ even with the extra zero channels.
-  m = _YNN_MIN_CHANNELS
-  cout_p = -(-m // ky) if max(cin_p, ky * cout) < m else cout
-  if (cin_p, cout_p) != (cin, cout):
-    kernel = jnp.pad(kernel, ((0, 0),) * 3 + ((0, cin_p - cin), (0, cout_p - cout)))
-  if any(pads[1]) or any(pads[2]) or cin_p != cin:
-    x = jnp.pad(x, ((0, 0), (0, 0), pads[1], pads[2], (0, cin_p - cin)))
-  cin = cin_p
-  yp, zp = ny + py0 + py1, nz + pz0 + pz1
-  w = jnp.transpose(kernel, (0, 2, 3, 1, 4)).reshape(kx, kz, cin, ky * cout_p)
-  y = _conv2d_mmgrad(x.reshape(b, nx, yp * zp, cin), w, (tuple(pads[0]), (0, kz - 1)),
-                     preferred_element_type)
-  y = y.reshape(b, nx, yp, zp, ky, cout_p)
-  out = y[:, :, 0: ny, :nz, 0, :cout]
-  for i in range(1, ky):
-    out = out + y[:, :, i: i + ny, :nz, i, :cout]
-  return out
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def _conv2d_mmgrad(x, w, pads, preferred_element_type=None):
-  """Stride-1 2D convolution (NHWC, HWIO) whose weight gradient is a batched matrix multiply.
-
-  The forward pass and the input gradient are XLA's own convolutions.  XLA's CPU weight gradient
-  (a convolution with batch and feature swapped: a GEMM with a tiny M·N and a K of every voxel)
-  was 2–2.5× slower than this: gather the ky·kz shifted copies of x on the channel axis and
-  contract them with the output gradient as a dot batched over the leading (x-slice) axis, then
-  sum the per-slice (ky·kz·Cin, Cout) products.
-  """
-  return _conv2d(x, w, pads, preferred_element_type)
-
-
-def _conv2d(x, w, pads, preferred_element_type):
-  return jax.lax.conv_general_dilated(x, w, window_strides=(1, 1), padding=pads,
-                                      dimension_numbers=("NHWC", "HWIO", "NHWC"),
-                                      preferred_element_type=preferred_element_type)
-
-
-def _conv2d_mmgrad_fwd(x, w, pads, preferred_element_type):
-  return _conv2d(x, w, pads, preferred_element_type), (x, w)
-
-
-def _conv2d_mmgrad_bwd(pads, preferred_element_type, res, g):
-  x, w = res
-  _, vjp_x = jax.vjp(lambda v: _conv2d(v, w, pads, preferred_element_type), x)
-  (dx,) = vjp_x(g)
-  ky, kz, cin, cout = w.shape
-  n, ny, nz, _ = x.shape
-  xp = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
-  patches = jnp.concatenate([xp[:, j: j + ny, k: k + nz] for j in range(ky) for k in range(kz)],
-                            axis=-1).reshape(n, ny * nz, ky * kz * cin)
-  dw = jnp.einsum("bvk,bvo->bko", patches, g.astype(x.dtype).reshape(n, ny * nz, cout),
-                  preferred_element_type=jnp.float32).sum(0)
-  return dx.astype(x.dtype), dw.reshape(ky, kz, cin, cout).astype(w.dtype)
-
-
-_conv2d_mmgrad.defvjp(_conv2d_mmgrad_fwd, _conv2d_mmgrad_bwd)
-
-
-def _same_pad(size: int, k: int, stride: int) -> tuple[int, int]:
-  out = -(-size // stride)
-  total = max((out - 1) * stride + k - size, 0)
-  return total // 2, total - total // 2
+# The 3D convolution's formulations live in `jaxskel.ops.conv3d` (re-exported here); the layers
+# below look `conv3d` up in this module when they are traced.
+from jaxskel.ops.conv3d import AUTO_IMPL, conv3d, resolve_impl  # noqa: E402,F401
 
 
 class Conv(nn.Module):
@@ -567,7 +297,7 @@ def init(rng: Array, *, cfg: ModelConfig, batch_size: int = 1) -> tuple[dict, di
   try:
     variables = fn.lower(rng).compile(
         compiler_options={"xla_backend_optimization_level": 0})(rng)
-  except Exception:  # an XLA without the option: the ordinary compile
+  except RuntimeError:  # JaxRuntimeError "No such compile option": the ordinary compile
     variables = fn(rng)
   return variables["params"], variables.get("batch_stats", {})
 

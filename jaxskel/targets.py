@@ -14,42 +14,13 @@ denser, so the exact segment distance is that construction without its sampling 
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxskel.experiment import TargetConfig  # noqa: F401  (re-exported)
+
 Array = jax.Array
-
-
-@dataclasses.dataclass(frozen=True)
-class TargetConfig:
-  """sigma: Gaussian standard deviation in voxels (the paper: unit variance, σ = 1).
-  where: "host" computes the maps in the data pipeline with `heatmaps_numpy` (each joint and
-  bone touches only the voxels within ``cutoff`` σ of it: ~100× less work than the dense maps
-  for a typical skeleton padded to 192 joints); "device" computes them densely inside the
-  jitted step with `heatmaps`.  cutoff: window radius in σ (values beyond are below
-  exp(-cutoff²/2): 3.4e-4 at 4σ).
-  outside: what a joint outside the shape's mask (a game rig's root on the floor between the
-  feet, a bone in the air below a floating body) becomes in the targets: "keep" (its Gaussian
-  stays where it is, so the masked loss sees at most its tail) or "snap" (it moves to the
-  nearest mask voxel, with its bones, so the network learns to put it on the shape where the
-  masked soft-NMS can find it; `snap_to_mask`).  Host targets only; the references a model is
-  judged against always keep their joints (BUILD_NOTES, "Joints outside the shape")."""
-
-  sigma: float = 1.0
-  where: str = "host"
-  cutoff: float = 4.0
-  outside: str = "keep"
-
-  def __post_init__(self):
-    if self.where not in ("host", "device"):
-      raise ValueError(f"targets.where {self.where!r}: 'host' or 'device'")
-    if not self.sigma > 0 or not self.cutoff > 0:
-      raise ValueError("targets.sigma and targets.cutoff must be > 0")
-    if self.outside not in ("keep", "snap"):
-      raise ValueError(f"targets.outside {self.outside!r}: 'keep' or 'snap'")
 
 
 def _grid_points(grid: int) -> Array:
