@@ -11,7 +11,6 @@ import dataclasses
 import functools
 import os
 import time
-import warnings
 from typing import Any
 
 import jax
@@ -19,30 +18,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxskel import model as model_lib
-from jaxskel import mst, nms, symmetry
+from jaxskel import symmetry
 from jaxskel.errors import InputError, JaxskelError
 from jaxskel.io.meshes import Mesh
 from jaxskel.io.rig import Skeleton
-
-DEFAULT_CONTROL = 0.02
-
-
-class PredictionWarning(UserWarning):
-  """A prediction that worked but is probably not what the user wanted (e.g. an empty joint
-  map); the CLI prints it as ``jaxskel: warning: ...``."""
-
-
-@dataclasses.dataclass(frozen=True)
-class PredictConfig:
-  """control: default granularity (the paper: 0.02).  use_symmetry: average the maps across a
-  detected bilateral plane.  mirror_tolerance: voxels within which reflected joints pair up."""
-
-  control: float = DEFAULT_CONTROL
-  use_symmetry: bool = True
-  nms: nms.NMSConfig = nms.NMSConfig()
-  mst: mst.MSTConfig = mst.MSTConfig()
-  symmetry_cfg: symmetry.SymmetryConfig = symmetry.SymmetryConfig()
-  mirror_tolerance: float = 1.5
+# The post-processing's names, importable from here as before.
+from jaxskel.postprocess import (  # noqa: F401
+    DEFAULT_CONTROL, PredictConfig, PredictionWarning, pair_mirrored, skeleton_from_maps,
+    symmetrize_maps)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -268,48 +251,6 @@ def probability_maps(model: LoadedModel, volume, control: float, *, encoded: Any
   return np.asarray(jp), np.asarray(bp)
 
 
-def pair_mirrored(joints_vox: np.ndarray, plane_vox: symmetry.Plane | None, tol: float
-                  ) -> np.ndarray | None:
-  if plane_vox is None:
-    return None
-  refl = plane_vox.reflect(joints_vox)
-  d = np.linalg.norm(refl[:, None] - joints_vox[None], axis=-1)
-  mirror = np.full(len(joints_vox), -1)
-  for j in np.argsort(d.min(1)):
-    k = int(np.argmin(d[j]))
-    if d[j, k] <= tol and mirror[j] < 0 and mirror[k] < 0:
-      mirror[j], mirror[k] = k, j
-  return mirror
-
-
-def skeleton_from_maps(joint_prob: np.ndarray, bone_prob: np.ndarray, volume, *,
-                       centroid_input: np.ndarray, plane: symmetry.Plane | None,
-                       cfg: PredictConfig = PredictConfig()) -> Skeleton:
-  """Soft-NMS on the joint map (masked to the shape), then the MST; joints in input coords."""
-  plane_vox = None
-  if plane is not None:
-    # normalised plane → voxel coordinates: x_n = origin + h · i.
-    plane_vox = symmetry.Plane(plane.normal, (plane.offset - plane.normal @ volume.origin)
-                               / volume.voxel_size, plane.score)
-  masked = joint_prob * volume.mask
-  pos, score, valid = nms.soft_nms_jit(masked, cfg=cfg.nms)
-  pos, score = np.asarray(pos)[np.asarray(valid)], np.asarray(score)[np.asarray(valid)]
-  if len(pos) == 0:
-    warnings.warn("no voxel of the joint map exceeds the NMS threshold "
-                  f"{cfg.nms.threshold}: returning a one-joint skeleton at the centroid",
-                  PredictionWarning, stacklevel=2)
-    return Skeleton(centroid_input[None], [-1], ("root",), np.zeros(1))
-  joints_vox = pos.astype(np.float64)
-  mirror = pair_mirrored(joints_vox, plane_vox, cfg.mirror_tolerance)
-  centroid_vox = volume.input_to_index(centroid_input[None])[0]
-  parents, root = mst.build_tree(joints_vox, bone_prob, volume.mask, centroid=centroid_vox,
-                                      mirror=mirror, cfg=cfg.mst,
-                                      plane=None if plane_vox is None else (plane_vox.normal,
-                                                                            plane_vox.offset))
-  names = tuple("root" if j == root else f"joint_{j}" for j in range(len(joints_vox)))
-  return Skeleton(volume.index_to_input(joints_vox), parents, names, score)
-
-
 def model_config(model: LoadedModel) -> PredictConfig:
   """The post-processing a model was tuned with (its card's ``default_control`` and
   ``nms`` {sigma, threshold}, as `jaxskel tune` finds them), else the paper's values."""
@@ -368,10 +309,7 @@ def predict(mesh: Mesh, *, model: LoadedModel, control: float | None = None,
   if cfg.use_symmetry and not checked:
     normalised = volume.transform.apply(mesh.vertices)
     plane, checked = symmetry.detect(normalised, mesh.faces, cfg=cfg.symmetry_cfg), True
-  if plane is not None:
-    pv = symmetry.Plane(plane.normal, (plane.offset - plane.normal @ volume.origin)
-                        / volume.voxel_size, plane.score)
-    jp, bp = symmetry.symmetrize_volume(jp, pv), symmetry.symmetrize_volume(bp, pv)
+  jp, bp = symmetrize_maps(jp, bp, plane=plane, volume=volume)
   lap("symmetry")
   sk = skeleton_from_maps(jp, bp, volume, centroid_input=mesh.vertices.mean(0), plane=plane,
                           cfg=cfg)

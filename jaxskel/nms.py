@@ -29,17 +29,17 @@ class NMSConfig:
   max_joints: int = 256
 
 
-def soft_nms(prob: Array, *, cfg: NMSConfig = NMSConfig()) -> tuple[Array, Array, Array]:
-  """prob (X, Y, Z) → (positions (M, 3) int32 voxel indices, scores (M,), valid (M,) bool)."""
+def _soft_nms(prob: Array, inv: Array, threshold: Array, *, max_joints: int
+              ) -> tuple[Array, Array, Array]:
+  """The loop; `inv` = 1/(2σ²) and `threshold` are float32 scalars (traced under jit)."""
   prob = jnp.asarray(prob, jnp.float32)
   shape = prob.shape
   axes = [jnp.arange(n, dtype=jnp.float32) for n in shape]
-  inv = 1.0 / (2.0 * cfg.sigma ** 2)
-  m = cfg.max_joints
+  m = max_joints
 
   def cond(carry):
     i, p, _, _, _ = carry
-    return (i < m) & (jnp.max(p) > cfg.threshold)
+    return (i < m) & (jnp.max(p) > threshold)
 
   def body(carry):
     i, p, pos, score, valid = carry
@@ -58,7 +58,26 @@ def soft_nms(prob: Array, *, cfg: NMSConfig = NMSConfig()) -> tuple[Array, Array
   return pos, score, valid
 
 
-soft_nms_jit = jax.jit(soft_nms, static_argnames=("cfg",))
+# Compiled once per (map shape, max_joints): σ and the threshold are traced, so a grid over
+# them (`jaxskel tune`) reuses one compilation.
+_soft_nms_compiled = jax.jit(_soft_nms, static_argnames=("max_joints",))
+
+
+def _traced_scalars(cfg: NMSConfig) -> tuple[np.float32, np.float32]:
+  """(1/(2σ²), threshold) rounded to float32 once, on the host, as the map's dtype needs."""
+  return np.float32(1.0 / (2.0 * cfg.sigma ** 2)), np.float32(cfg.threshold)
+
+
+def soft_nms(prob: Array, *, cfg: NMSConfig = NMSConfig()) -> tuple[Array, Array, Array]:
+  """prob (X, Y, Z) → (positions (M, 3) int32 voxel indices, scores (M,), valid (M,) bool)."""
+  inv, threshold = _traced_scalars(cfg)
+  return _soft_nms(prob, inv, threshold, max_joints=cfg.max_joints)
+
+
+def soft_nms_jit(prob: Array, *, cfg: NMSConfig = NMSConfig()) -> tuple[Array, Array, Array]:
+  """`soft_nms`, jitted: one compilation per map shape and ``cfg.max_joints``."""
+  inv, threshold = _traced_scalars(cfg)
+  return _soft_nms_compiled(prob, inv, threshold, max_joints=cfg.max_joints)
 
 
 def soft_nms_numpy(prob: np.ndarray, *, cfg: NMSConfig = NMSConfig()

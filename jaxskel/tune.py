@@ -6,7 +6,9 @@ effect of the vertex-density bandwidth (the paper's 10 × mean edge length) on t
 
 Work is shared across the grid: per character and bandwidth the features, the symmetry plane,
 the encoder activations and the reference shape diameters are computed once; per granularity
-the probability maps once; only soft-NMS, the MST and the metrics run per (σ, threshold).
+the probability maps (symmetrised as `predict` does, `postprocess.symmetrize_maps`) once;
+only soft-NMS (compiled once for the whole grid: σ and the threshold are traced), the MST and
+the metrics run per (σ, threshold), through `postprocess.skeleton_from_maps` as in `predict`.
 
     rows = tune(characters, model=model, grid=TuneGrid())
     best = best_row(rows, metric="cd_joint")
@@ -24,7 +26,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from jaxskel import inference as predict, metrics, nms, symmetry
+from jaxskel import inference as predict, metrics, postprocess, symmetry
 from jaxskel.errors import JaxskelError
 from jaxskel.io.meshes import Mesh
 from jaxskel.io.rig import Skeleton
@@ -62,7 +64,8 @@ KEYS = ("bandwidth", "control", "sigma", "threshold")
 
 
 def tune(characters: Iterable[tuple[str, Mesh, Skeleton]], *, model: predict.LoadedModel,
-         grid: TuneGrid = TuneGrid(), base: predict.PredictConfig = predict.PredictConfig(),
+         grid: TuneGrid = TuneGrid(),
+         base: postprocess.PredictConfig = postprocess.PredictConfig(),
          log: Callable[[str], None] | None = None) -> list[dict]:
   """Mean metrics over `characters` ((name, mesh, reference skeleton) triples) for every grid
   point.  Returns rows {bandwidth, control, sigma, threshold, joints (mean predicted count),
@@ -85,17 +88,14 @@ def tune(characters: Iterable[tuple[str, Mesh, Skeleton]], *, model: predict.Loa
       encoded = predict.encode(model, volume)
       for c in grid.controls:
         jp, bp = predict.probability_maps(model, volume, c, encoded=encoded)
-        if plane is not None:
-          pv = symmetry.Plane(plane.normal, (plane.offset - plane.normal @ volume.origin)
-                              / volume.voxel_size, plane.score)
-          jp, bp = symmetry.symmetrize_volume(jp, pv), symmetry.symmetrize_volume(bp, pv)
+        jp, bp = postprocess.symmetrize_maps(jp, bp, plane=plane, volume=volume)
         for s, t in itertools.product(grid.sigmas, grid.thresholds):
           cfg = dataclasses.replace(base, nms=dataclasses.replace(base.nms, sigma=s,
                                                                   threshold=t))
           with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # an empty map: one joint, counted
-            sk = predict.skeleton_from_maps(jp, bp, volume, centroid_input=mesh.vertices.mean(0),
-                                            plane=plane, cfg=cfg)
+            sk = postprocess.skeleton_from_maps(jp, bp, volume, plane=plane, cfg=cfg,
+                                                centroid_input=mesh.vertices.mean(0))
           m = metrics.evaluate(sk, ref, mesh, ref_diameter=diam)
           per_point.setdefault((bw, c, s, t), []).append({**m, "joints": sk.num_joints})
     log(f"{name}: done ({count})")
