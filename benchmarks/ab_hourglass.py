@@ -5,9 +5,10 @@
     python benchmarks/ab_hourglass.py impl=wide_out,cinm=1 impl=wide_out --resolution 64
 
 Each positional argument is one variant, a comma-separated list of settings (empty: the
-defaults): `impl=NAME` (`ModelConfig.conv_impl`), `ynnmin=N` and `cinm=N` (the channel padding
-rules of the "wide_out" formulation, `jaxskel.model._YNN_MIN_CHANNELS` and `_CIN_MULTIPLE`; 0
-and 1 turn them off).  Every variant is compiled first (same random weights, 4 modules, batch
+defaults): `impl=NAME` (a formulation of benchmarks/conv3d_variants.py: jaxskel's
+`ModelConfig.conv_impl` values and the ones it no longer ships), `ynnmin=N` and `cinm=N` (the
+channel padding rules of the "wide_out" formulation, `jaxskel.ops.conv3d.YNN_MIN_CHANNELS` and
+`CIN_MULTIPLE`; 0 and 1 turn them off).  Every variant is compiled first (same random weights, 4 modules, batch
 1), its outputs are compared with the first variant's (max |a - b| / max |a| over the output
 leaves: logits, or with --train the parameter gradients, where leaves whose gradient is
 analytically ~0 show float noise), then the calls alternate, `--reps` each, in forward-reverse
@@ -54,11 +55,11 @@ def main(argv=None):
   import numpy as np
 
   sys.path.insert(0, str(Path(__file__).resolve().parent))
+  import conv3d_variants
   from profile_hourglass import random_network
   n = args.resolution
   params, state, vol, ctl, target = random_network(
       model.ModelConfig(grid=n, num_modules=args.modules))
-  defaults = (model._YNN_MIN_CHANNELS, model._CIN_MULTIPLE)
 
   variants = []
   for spec in args.variants:
@@ -66,10 +67,11 @@ def main(argv=None):
     unknown = set(kv) - {"impl", "ynnmin", "cinm"}
     if unknown:
       raise SystemExit(f"unknown setting(s) {sorted(unknown)} in {spec!r}")
-    cfg = model.ModelConfig(grid=n, num_modules=args.modules, conv_impl=kv.get("impl", "auto"))
-    # read while tracing, so they are set around lower() only
-    model._YNN_MIN_CHANNELS = int(kv.get("ynnmin", defaults[0]))
-    model._CIN_MULTIPLE = int(kv.get("cinm", defaults[1]))
+    impl = kv.get("impl", "auto")
+    cfg = model.ModelConfig(grid=n, num_modules=args.modules,
+                            conv_impl=conv3d_variants.config_impl(impl))
+    settings = {name: int(kv[key]) for key, name in
+                (("ynnmin", "min_channels"), ("cinm", "cin_multiple")) if key in kv}
     if args.train:
       def loss(p, s, v, cfg=cfg):
         outs, new_state = model.apply(p, s, v, ctl, train=True, rng=jax.random.key(0), cfg=cfg)
@@ -79,8 +81,8 @@ def main(argv=None):
     else:
       fn = jax.jit(lambda p, s, v, cfg=cfg: model.apply(p, s, v, ctl, train=False, rng=None,
                                                          cfg=cfg)[0])
-    f = fn.lower(params, state, vol).compile()
-    model._YNN_MIN_CHANNELS, model._CIN_MULTIPLE = defaults
+    with conv3d_variants.network_formulation(impl, **settings):  # read while tracing
+      f = fn.lower(params, state, vol).compile()
     out = jax.tree.map(np.asarray, f(params, state, vol))
     variants.append((spec or "defaults", f, out))
 

@@ -40,8 +40,14 @@ TOL = 1e-4
 
 
 def _cfg(args, res):
+  """The network's config; a formulation jaxskel does not ship (benchmarks/conv3d_variants.py)
+  is put in force for the rest of the process."""
+  sys.path.insert(0, str(Path(__file__).resolve().parent))
+  import conv3d_variants
+
   from jaxskel.model import ModelConfig
-  return ModelConfig(grid=res, num_modules=args.modules, conv_impl=args.impl, dtype=args.dtype)
+  return ModelConfig(grid=res, num_modules=args.modules, conv_impl=conv3d_variants.use(args.impl),
+                     dtype=args.dtype)
 
 
 def _setup(args, res):
@@ -221,7 +227,9 @@ def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   p.add_argument("--resolution", type=int, choices=RESOLUTIONS + (16, 24, 32), default=None)
   p.add_argument("--json", type=Path, default=None)
-  p.add_argument("--impl", default="auto", help="jaxskel conv_impl (default auto)")
+  p.add_argument("--impl", default="auto",
+                 help="conv formulation, jaxskel's conv_impl or one of benchmarks/"
+                      "conv3d_variants.py (default auto)")
   p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
   p.add_argument("--modules", type=int, default=4)
   p.add_argument("--repeats", type=int, default=5)

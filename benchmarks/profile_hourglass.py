@@ -20,6 +20,7 @@ import collections
 import gzip
 import json
 import re
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -51,7 +52,8 @@ def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   p.add_argument("--resolution", type=int, default=88)
   p.add_argument("--modules", type=int, default=4)
-  p.add_argument("--impl", default="auto")
+  p.add_argument("--impl", default="auto",
+                 help="conv formulation (jaxskel's or benchmarks/conv3d_variants.py's)")
   p.add_argument("--train", action="store_true", help="profile forward + backward (training)")
   p.add_argument("--repeats", type=int, default=3)
   p.add_argument("--top", type=int, default=25)
@@ -62,7 +64,10 @@ def main(argv=None):
   import jax
   import jax.numpy as jnp
 
-  cfg = model.ModelConfig(grid=args.resolution, num_modules=args.modules, conv_impl=args.impl)
+  sys.path.insert(0, str(Path(__file__).resolve().parent))
+  import conv3d_variants
+  cfg = model.ModelConfig(grid=args.resolution, num_modules=args.modules,
+                          conv_impl=conv3d_variants.use(args.impl))
   params, state, vol, ctl, target = random_network(cfg)
   if args.train:
 

@@ -46,7 +46,8 @@ def test_conv_formulations_match_numpy(impl, k, stride, rng):
 @pytest.mark.parametrize("k,stride,n", [(3, 1, 6), (5, 1, 6), (2, 2, 6), (1, 1, 4), (3, 2, 6)])
 def test_conv_gradients_match_xla(impl, k, stride, n, rng):
   """Every formulation's gradients (input and kernel) against lax's own 3D convolution,
-  including the custom weight gradient of "slices_out" / "wide_out" and the space-to-depth path."""
+  including the custom weight gradient of "wide_out" and the space-to-depth path (the
+  formulations jaxskel no longer ships: `python benchmarks/conv3d_variants.py`)."""
   x = jnp.asarray(rng.normal(size=(2, n, n, n, 2)), jnp.float32)
   w = jnp.asarray(rng.normal(size=(k, k, k, 2, 3)), jnp.float32)
   f = lambda impl: jax.grad(lambda x, w: jnp.sum(jnp.sin(model.conv3d(x, w, stride=stride,
@@ -57,7 +58,7 @@ def test_conv_gradients_match_xla(impl, k, stride, n, rng):
                                atol=1e-4 * float(np.max(np.abs(np.asarray(a)))))
 
 
-@pytest.mark.parametrize("impl", ["slices_out", "wide_out"])
+@pytest.mark.parametrize("impl", ["wide_out"])
 @pytest.mark.parametrize("k", [2, 3, 5])
 def test_conv_formulations_on_a_box_grid(impl, k, rng):
   """x, y and z of different sizes (the wide_out image mixes y and z: a transposed reshape
@@ -79,7 +80,7 @@ def test_bfloat16_conv_accumulates_in_float32(rng):
   x = jnp.asarray(rng.normal(size=(1, 8, 8, 8, 8)), jnp.float32)
   w = jnp.asarray(rng.normal(size=(3, 3, 3, 8, 8)) * 0.1, jnp.float32)
   ref = np.asarray(model.conv3d(x, w, impl="xla"))
-  for impl in ("xla", "slices_out", "wide_out"):
+  for impl in ("xla", "wide_out"):
     got = model.conv3d(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16), impl=impl,
                        preferred_element_type=jnp.float32)
     assert got.dtype == jnp.float32
@@ -91,7 +92,9 @@ def test_auto_impl_per_backend(monkeypatch):
   assert model.resolve_impl("auto") == model.AUTO_IMPL.get(jax.default_backend(), "xla")
   monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
   assert model.resolve_impl("auto") == "xla"
-  assert model.resolve_impl("slices") == "slices"
+  assert model.resolve_impl("wide_out") == "wide_out"
+  with pytest.raises(ValueError, match="unknown conv impl"):
+    model.conv3d(jnp.zeros((1, 4, 4, 4, 1)), jnp.zeros((3, 3, 3, 1, 1)), impl="slices")
 
 
 def test_configure_cpu_sets_flags_once(monkeypatch):
@@ -195,21 +198,22 @@ def test_torch_mirror_agrees():
 
 
 def test_ab_benchmark_compares_variants():
-  """benchmarks/ab_hourglass.py: the channel-padding rules switched off give the same network
-  (the padded channels are zeros that are dropped), and a row of timings per variant."""
+  """benchmarks/ab_hourglass.py: the channel-padding rules switched off and a formulation
+  jaxskel no longer ships (benchmarks/conv3d_variants.py) give the same network (the padded
+  channels are zeros that are dropped), and a row of timings per variant."""
   import re
   import subprocess
   import sys
   from pathlib import Path
   script = Path(__file__).resolve().parents[1] / "benchmarks" / "ab_hourglass.py"
   out = subprocess.run([sys.executable, str(script), "", "ynnmin=0,cinm=1", "impl=xla",
-                        "--resolution", "16", "--modules", "1", "--reps", "1"],
+                        "impl=slices_out", "--resolution", "16", "--modules", "1", "--reps", "1"],
                        capture_output=True, text=True, timeout=600, check=True).stdout
   diffs = [float(x) for x in re.findall(r"max rel\. difference from defaults: (\S+)", out)]
-  assert len(diffs) == 2 and max(diffs) < 1e-4, out
+  assert len(diffs) == 3 and max(diffs) < 1e-4, out
   rows = [l for l in out.splitlines()
-          if l.startswith(("defaults", "ynnmin=0", "impl=xla")) and "difference" not in l]
-  assert len(rows) == 3 and all(float(l.split()[1]) > 0 for l in rows), out
+          if l.startswith(("defaults", "ynnmin=0", "impl=")) and "difference" not in l]
+  assert len(rows) == 4 and all(float(l.split()[1]) > 0 for l in rows), out
 
 
 def test_config_variants():
