@@ -49,7 +49,7 @@ _LAZY = {
     "plot_cross_sections": ("jaxskel.plotting", "plot_cross_sections"),
     "plot_probability_sections": ("jaxskel.plotting", "plot_probability_sections"),
     "draw_rig": ("jaxskel.render", "draw_rig"),
-    "save_skeleton": ("jaxskel.io.export", "save_skeleton"),
+    "save_skeleton": ("jaxskel.rigging", "save_skeleton"),
     "read_skeleton": ("jaxskel.io.export", "read_skeleton"),
     "read_metrics": ("jaxskel.train", "read_metrics"),
     "read_sweep_results": ("jaxskel.sweep", "read_results"),

@@ -15,7 +15,7 @@ import trimesh
 from jaxskel.binding import (BindConfig, _cotan_system, _diffuse, _SegmentTester, bind_skin,
                              nearest_bone_weights)
 from jaxskel.errors import InputError
-from jaxskel.io import gltf
+from jaxskel.io import rigged
 from jaxskel.io.rig import Skeleton
 
 
@@ -367,7 +367,7 @@ def test_real_characters_agree_with_their_artists_better_than_nearest_bone(real_
   paths = sorted((real_dev / "originals").glob("*.glb"))
   heat, near = [], []
   for path in paths:
-    mesh, rig, _ = gltf.import_rig(path, clean=True)
+    mesh, rig, _ = rigged.import_rig(path, clean=True)
     sk, ref = rig.skeleton, rig.weights
     painted = ref.sum(1) > 0
     w = bind_skin(mesh.vertices, mesh.faces, sk)

@@ -615,6 +615,41 @@ def test_glb_bad_inputs(tmp_path, capsule):
   assert os.listdir(tmp_path) == []
 
 
+# --------------------------------------------------------------- writer and binder (rigging)
+
+
+def test_write_skeleton_writes_the_weights_it_is_given(tmp_path, capsule):
+  """`export.write_skeleton` binds nothing: .txt/.glb take the weights as an argument, and
+  `jaxskel.rigging.save_skeleton` is bone heat (or nearest bone) followed by that writer."""
+  from jaxskel import binding, rigging
+
+  v, f = capsule
+  sk = branching_skeleton()
+  mesh = meshes.Mesh(v, f)
+  w = binding.bind_skin(v, f, sk)
+  for ext in (".glb", ".txt"):
+    export.write_skeleton(sk, tmp_path / f"given{ext}", mesh=mesh, weights=w)
+    rigging.save_skeleton(sk, tmp_path / f"saved{ext}", mesh=mesh)
+    assert (tmp_path / f"given{ext}").read_bytes() == (tmp_path / f"saved{ext}").read_bytes()
+    with pytest.raises(ValueError, match="skin weights"):
+      export.write_skeleton(sk, tmp_path / f"none{ext}", mesh=mesh)
+    with pytest.raises(InputError, match="needs the mesh"):
+      rigging.save_skeleton(sk, tmp_path / f"none{ext}")
+  near = binding.nearest_bone_weights(v, sk)
+  export.write_skeleton(sk, tmp_path / "near_given.txt", mesh=mesh, weights=near)
+  rigging.save_skeleton(sk, tmp_path / "near_saved.txt", mesh=mesh, weights="nearest")
+  assert ((tmp_path / "near_given.txt").read_bytes()
+          == (tmp_path / "near_saved.txt").read_bytes())
+  with pytest.raises(ValueError, match="'heat', 'nearest'"):
+    rigging.save_skeleton(sk, tmp_path / "bad.glb", mesh=mesh, weights="magic")
+  with pytest.raises(InputError, match="unsupported output format"):
+    rigging.save_skeleton(sk, tmp_path / "bad.obj", mesh=mesh)
+  rigging.save_skeleton(sk, tmp_path / "s.json")
+  assert export.read_skeleton(tmp_path / "s.json").num_joints == sk.num_joints
+  assert not any(p.name.startswith("none") or p.name.startswith("bad")
+                 for p in tmp_path.iterdir())
+
+
 # ------------------------------------------------------------------------------ atomic writing
 
 

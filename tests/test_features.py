@@ -418,6 +418,46 @@ def test_real_dev_full_extraction_is_sane():
     assert vol.density.min() >= 0 and vol.density.max() > 0
 
 
+# ------------------------------------------------------------------------------- one weld
+
+
+def test_a_loaded_mesh_is_welded_once_and_its_features_are_unchanged(tmp_path, monkeypatch):
+  """`load_mesh` welds; `extract(..., welded=True)` (the CLI's predict and features path) does
+  not weld again, and gives bit-identical features to a second weld."""
+  from jaxskel.io import meshes
+
+  m = trimesh.creation.capsule(height=1.0, radius=0.3, count=[12, 12])
+  v, f = np.asarray(m.vertices), np.asarray(m.faces)
+  v = np.concatenate([v, v[:30]])  # split seams: duplicated vertices for the loader to weld
+  f = np.where(f < 30, f + len(m.vertices), f)
+  path = tmp_path / "seams.obj"
+  meshes.save_mesh(path, meshes.Mesh(v, f))
+  calls = []
+  real_weld = meshes.weld
+
+  def counting_weld(*a, **k):
+    calls.append(1)
+    return real_weld(*a, **k)
+
+  monkeypatch.setattr(meshes, "weld", counting_weld)
+  cfg = FeatureConfig(resolution=32)
+  mesh = meshes.load_mesh(path)
+  assert len(calls) == 1 and len(mesh.vertices) < len(v)
+  once = extract(mesh.vertices, mesh.faces, cfg=cfg, path=str(path), welded=True)
+  assert len(calls) == 1
+  twice = extract(mesh.vertices, mesh.faces, cfg=cfg, path=str(path))
+  assert len(calls) == 2
+  for name in ("channels", "mask", "surface", "origin"):
+    a, b = getattr(once, name), getattr(twice, name)
+    assert a.dtype == b.dtype and np.array_equal(a, b) and a.tobytes() == b.tobytes(), name
+  assert (once.voxel_size, once.scale) == (twice.voxel_size, twice.scale)
+  assert np.array_equal(once.translation, twice.translation)
+  # the cheap checks still run on a welded mesh (here the feature size limit)
+  with pytest.raises(InputError, match="over the limit"):
+    extract(mesh.vertices, mesh.faces, cfg=FeatureConfig(resolution=32, max_faces=10),
+            welded=True)
+
+
 # ----------------------------------------------------------------------------------- bad input
 
 def _one_line(err: pytest.ExceptionInfo) -> str:

@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 
 from jaxskel import cli
 from jaxskel.errors import InputError
-from jaxskel.io import gltf, meshes
+from jaxskel.io import gltf, meshes, rigged
 
 # ------------------------------------------------------------------------------- file builders
 
@@ -408,11 +408,11 @@ def test_valid_base_files_read(tmp_path, capsys):
   """The builders make valid files (so each hostile case is one change away from a good one)."""
   doc, binary = base_file()
   path = write_glb(tmp_path / "ok.glb", doc, binary)
-  mesh, rig, _ = gltf.import_rig(path, clean=False)
+  mesh, rig, _ = rigged.import_rig(path, clean=False)
   assert len(mesh.faces) == 1 and rig.skeleton.names == ("j0", "j1")
   np.testing.assert_allclose(rig.skeleton.joints, [[0, 0, 0], [0, 0.1, 0]], atol=1e-7)
   gl = write_gltf(tmp_path / "model", doc, binary)
-  assert gltf.import_rig(gl, clean=False)[1].skeleton.num_joints == 2
+  assert rigged.import_rig(gl, clean=False)[1].skeleton.num_joints == 2
   data_uri = copy.deepcopy(doc)
   import base64
 
@@ -449,7 +449,7 @@ def _chain_file(tmp_path, n, **kw):
 
 def _timed_import(path, clean):
   t0 = time.perf_counter()
-  mesh, rig, report = gltf.import_rig(path, clean=clean)
+  mesh, rig, report = rigged.import_rig(path, clean=clean)
   return time.perf_counter() - t0, rig, report
 
 
@@ -553,7 +553,7 @@ def test_mutated_glb_reads_or_raises_input_error(tmp_path_factory, edits, flips,
     binary = binary[:cut]
   path = tmp_path_factory.mktemp("mut") / "m.glb"
   write_glb(path, doc, bytes(binary))
-  for read in (lambda: meshes.load_mesh(path), lambda: gltf.import_rig(path, clean=True),
+  for read in (lambda: meshes.load_mesh(path), lambda: rigged.import_rig(path, clean=True),
                lambda: gltf.read_gltf(path)):
     try:
       result = read()

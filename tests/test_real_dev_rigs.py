@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 
 from tests.conftest import REAL_DEV_NAMES, real_dev_params
 from jaxskel import cli
-from jaxskel.io import gltf, meshes, rig
+from jaxskel.io import meshes, rig, rigged
 
 
 def _reference(real_dev, name, full=False):
@@ -34,7 +34,7 @@ def _assert_same_rig(got: rig.Rig, ref: rig.Rig, diag: float):
 @pytest.mark.parametrize("name", real_dev_params())
 @pytest.mark.parametrize("clean", [True, False])
 def test_import_matches_conversion(real_dev, name, clean):
-  mesh, got, report = gltf.import_rig(real_dev / "originals" / f"{name}.glb", clean=clean)
+  mesh, got, report = rigged.import_rig(real_dev / "originals" / f"{name}.glb", clean=clean)
   obj, ref = _reference(real_dev, name, full=not clean)
   diag = float(np.linalg.norm(obj.vertices.max(0) - obj.vertices.min(0)))
   _assert_same_rig(got, ref, diag)
@@ -82,7 +82,7 @@ def test_cli_bind_real_dev_writes_valid_glbs(real_dev, tmp_path):
   for name, out, report in zip(REAL_DEV_NAMES, outputs, validate_many(outputs)):
     assert_valid(report)
     _, ref = _reference(real_dev, name)
-    back_mesh, back, _ = gltf.import_rig(out, clean=False)
+    back_mesh, back, _ = rigged.import_rig(out, clean=False)
     obj = meshes.load_mesh(real_dev / "converted" / f"quaternius_{name}.obj")
     diag = float(np.linalg.norm(obj.vertices.max(0) - obj.vertices.min(0)))
     _assert_same_rig(back, rig.Rig(ref.skeleton), diag)

@@ -1,7 +1,7 @@
 """The glTF skin importer against the 141 train-artist conversions (independent reference files).
 
 The rules these conversions follow (train-artist and real-dev READMEs), all implemented by
-`jaxskel.io.gltf.import_rig`, none keyed on file names:
+`jaxskel.io.rigged.import_rig`, none keyed on file names:
 
 * bind pose: where every joint's skinning matrix (pose × inverse bind matrix) is one matrix, the
   node pose is the bind pose and vertices are skinned with it, each primitive with its own skin
@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 from tests.conftest import TRAIN_ARTIST, TRAIN_ARTIST_ORIGINALS, train_artist_params
 from jaxskel import cli
 from tests.test_real_dev_rigs import _assert_same_rig  # one comparison for both folders
-from jaxskel.io import gltf, meshes, rig
+from jaxskel.io import meshes, rig, rigged
 
 # One of each kind of file: Draco-compressed, multi-skin (per-part IBMs), FBX2glTF bind-shape with
 # a prop on a bone, KayKit (control-* / ...IK helpers), unweighted vertices, Kenney (two skins).
@@ -71,7 +71,7 @@ def _assert_same_skin(vertices, got: rig.Rig, obj, ref: rig.Rig, diag: float):
 @pytest.mark.parametrize("name", train_artist_params())
 @pytest.mark.parametrize("clean", [True, False])
 def test_import_matches_conversion(train_artist, name, clean):
-  mesh, got, _ = gltf.import_rig(train_artist / "originals" / TRAIN_ARTIST_ORIGINALS[name],
+  mesh, got, _ = rigged.import_rig(train_artist / "originals" / TRAIN_ARTIST_ORIGINALS[name],
                                  clean=clean)
   obj, diag, ref = _reference(name, full=not clean)
   _assert_same_rig(got, ref, diag)

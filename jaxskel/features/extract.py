@@ -30,16 +30,27 @@ def numpy_rng(key) -> np.random.Generator:
 
 
 def prepare_mesh(vertices: np.ndarray, faces: np.ndarray, *, cfg: FeatureConfig,
-                 path: str | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+                 path: str | None = None, welded: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray, dict]:
   """Checks a raw mesh and cleans it for feature extraction: `check_mesh` (weld, drop
   degenerate faces, size limits), duplicate faces removed, winding made consistent across
   manifold edges (`geometry.make_winding_consistent`), inside-out closed components flipped.
   Raises a one-line `InputError` for an empty, flat (coplanar: no volume) or single-triangle
-  mesh.  Returns (vertices, faces, notes)."""
+  mesh.  Returns (vertices, faces, notes).
+
+  `welded`: the arrays are a `Mesh` that `jaxskel.io.meshes.load_mesh` or `check_mesh`
+  returned with `LoadConfig`'s ``weld`` and ``drop_degenerate`` on (the defaults, and the
+  CLI's).  Then the weld and the degenerate-face drop are not repeated: on such arrays they
+  change no bit (every vertex is already unique, so the weld's first-occurrence index is the
+  identity, and no face is degenerate), and the weld's sort is the costly part of the check.
+  The cheap checks (size limits, index range, finite coordinates, extent) still run, since the
+  feature limits may be tighter than the loader's.  Raw arrays (the default) are checked whole.
+  """
+  load_cfg = LoadConfig(max_faces=cfg.max_faces, max_vertices=cfg.max_vertices,
+                        weld=not welded, drop_degenerate=not welded)
   try:
     with np.errstate(over="ignore", invalid="ignore"):  # absurd coordinates: refused below
-      mesh = check_mesh(vertices, faces, path=path,
-                        cfg=LoadConfig(max_faces=cfg.max_faces, max_vertices=cfg.max_vertices))
+      mesh = check_mesh(vertices, faces, path=path, cfg=load_cfg)
   except InputError:
     raise
   except (TypeError, ValueError) as e:  # arrays that are not N × 3 / M × 3
@@ -65,12 +76,13 @@ def prepare_mesh(vertices: np.ndarray, faces: np.ndarray, *, cfg: FeatureConfig,
 
 
 def extract_timed(vertices: np.ndarray, faces: np.ndarray, *, cfg: FeatureConfig = FeatureConfig(),
-                  key=None, path: str | None = None) -> tuple[FeatureVolume, dict]:
+                  key=None, path: str | None = None, welded: bool = False
+                  ) -> tuple[FeatureVolume, dict]:
   """`extract`, also returning wall-clock seconds per stage and a few notes."""
   rng = numpy_rng(key)
   times = {}
   t0 = time.perf_counter()
-  v, f, notes = prepare_mesh(vertices, faces, cfg=cfg, path=path)
+  v, f, notes = prepare_mesh(vertices, faces, cfg=cfg, path=path, welded=welded)
   vn, transform = normalize(v)
   grid = grid_for(vn, cfg=cfg)
   times["prepare"] = time.perf_counter() - t0
@@ -115,7 +127,7 @@ def extract_timed(vertices: np.ndarray, faces: np.ndarray, *, cfg: FeatureConfig
 
 
 def extract(vertices: np.ndarray, faces: np.ndarray, *, cfg: FeatureConfig = FeatureConfig(),
-            key=None, path: str | None = None) -> FeatureVolume:
+            key=None, path: str | None = None, welded: bool = False) -> FeatureVolume:
   """The network input for a mesh given in its own (input) coordinates.
 
   The mesh is checked and cleaned (`prepare_mesh`), normalised with
@@ -125,5 +137,8 @@ def extract(vertices: np.ndarray, faces: np.ndarray, *, cfg: FeatureConfig = Fea
   (`density.vertex_density`), and the mask (surface or interior voxels).  `key` (a JAX PRNG key,
   default ``PRNGKey(0)``) drives the surface sampling and ray patterns; `path` only names the
   mesh in errors and warnings.  A mesh with no interior voxel gets a `FeatureWarning`.
+  `welded`: True for a mesh straight from `jaxskel.io.meshes.load_mesh` (default
+  `LoadConfig`), which is then not welded a second time (see `prepare_mesh`); the features are
+  bit-identical either way.
   """
-  return extract_timed(vertices, faces, cfg=cfg, key=key, path=path)[0]
+  return extract_timed(vertices, faces, cfg=cfg, key=key, path=path, welded=welded)[0]

@@ -29,7 +29,7 @@ import numpy as np
 
 from jaxskel.errors import InputError
 from jaxskel.io import atomic
-from jaxskel.io.rig import Skeleton, tree_problem
+from jaxskel.io.rig import Rig, Skeleton, tree_problem, write_rig_info
 
 SKELETON_FORMAT = "jaxskel-skeleton/1"
 SKELETON_FORMATS = (".json", ".txt", ".glb", ".gltf")
@@ -595,12 +595,13 @@ def write_glb(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
 OUTPUT_FORMATS = (".glb", ".json", ".txt", ".bvh")
 
 
-def save_skeleton(skeleton: Skeleton, path: str | os.PathLike, *, mesh=None,
-                  weights: str | np.ndarray = "heat") -> None:
+def write_skeleton(skeleton: Skeleton, path: str | os.PathLike, *, mesh=None,
+                   weights: np.ndarray | None = None) -> None:
   """Writes `skeleton` in the format named by the extension: ``.json`` (joints and tree),
   ``.bvh`` (rest pose), ``.txt`` (RigNet rig_info with skin weights) or ``.glb`` (the mesh,
-  rigged and skinned).  The last two need `mesh`; `weights` is "heat" (bone heat, default),
-  "nearest" (nearest bone) or a (V, J) array.  Written atomically."""
+  rigged and skinned).  The last two need `mesh` and its (V, J) skin `weights`, as given: this
+  writer computes none (`jaxskel.rigging.save_skeleton` binds, then calls it).  Written
+  atomically."""
   path = os.fspath(path)
   ext = os.path.splitext(path)[1].lower()
   if ext not in OUTPUT_FORMATS:
@@ -612,17 +613,10 @@ def save_skeleton(skeleton: Skeleton, path: str | os.PathLike, *, mesh=None,
     return write_bvh(path, skeleton)
   if mesh is None:
     raise InputError(path, f"{ext} output needs the mesh (skin weights)")
-  from jaxskel import binding
-  from jaxskel.io import rig
-
-  if isinstance(weights, str):
-    if weights not in ("heat", "nearest"):
-      raise ValueError(f"weights {weights!r}: 'heat', 'nearest' or an array")
-    w = (binding.nearest_bone_weights(mesh.vertices, skeleton) if weights == "nearest"
-         else binding.bind_skin(mesh.vertices, mesh.faces, skeleton))
-  else:
-    w = np.asarray(weights)
+  if weights is None:
+    raise ValueError(f"{ext} output needs the skin weights (a (V, J) array)")
+  w = np.asarray(weights)
   if ext == ".txt":
-    rig.write_rig_info(path, rig.Rig(skeleton, w))
+    write_rig_info(path, Rig(skeleton, w))
   else:
     write_glb(path, mesh.vertices, mesh.faces, skeleton, w)
