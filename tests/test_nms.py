@@ -40,3 +40,31 @@ def test_known_peaks_and_stopping():
   capped = nms.soft_nms_jit(np.random.default_rng(0).uniform(0.5, 1, (10, 10, 10)),
                             cfg=NMSConfig(sigma=0.5, max_joints=7))
   assert int(np.asarray(capped[2]).sum()) == 7
+
+
+def test_sigma_and_threshold_do_not_recompile():
+  """σ and the threshold are traced: a 3 × 3 grid over them at one max_joints traces the loop
+  once; another max_joints (a static size) once more.  Every point still equals the loop."""
+  prob = gaussian_filter(np.random.default_rng(7).uniform(size=(11, 7, 5)), 1.2)
+  prob = (prob / prob.max()).astype(np.float32)
+  nms._soft_nms_compiled.clear_cache()
+  assert nms._soft_nms_compiled._cache_size() == 0
+  for sigma in (1.5, 2.5, 4.0):
+    for threshold in (0.05, 0.2, 0.6):
+      cfg = NMSConfig(sigma=sigma, threshold=threshold, max_joints=16)
+      pos, score, valid = nms.soft_nms_jit(prob, cfg=cfg)
+      ref_pos, ref_score = nms.soft_nms_numpy(prob, cfg=cfg)
+      k = int(np.asarray(valid).sum())
+      assert k == len(ref_pos)
+      np.testing.assert_array_equal(np.asarray(pos)[:k], ref_pos)
+      np.testing.assert_allclose(np.asarray(score)[:k], ref_score, rtol=1e-5)
+      assert nms._soft_nms_compiled._cache_size() == 1
+  nms.soft_nms_jit(prob, cfg=NMSConfig(max_joints=8))
+  assert nms._soft_nms_compiled._cache_size() == 2
+
+
+def test_unjitted_equals_jitted():
+  prob = gaussian_filter(np.random.default_rng(3).uniform(size=(9, 8, 7)), 1.0)
+  cfg = NMSConfig(sigma=2.0, threshold=0.3, max_joints=12)
+  for a, b in zip(nms.soft_nms(prob, cfg=cfg), nms.soft_nms_jit(prob, cfg=cfg)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
