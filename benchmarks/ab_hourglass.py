@@ -8,15 +8,15 @@ Each positional argument is one variant, a comma-separated list of settings (emp
 defaults): `impl=NAME` (a formulation of benchmarks/conv3d_variants.py: jaxskel's
 `ModelConfig.conv_impl` values and the ones it no longer ships), `ynnmin=N` and `cinm=N` (the
 channel padding rules of the "wide_out" formulation, `jaxskel.ops.conv3d.YNN_MIN_CHANNELS` and
-`CIN_MULTIPLE`; 0 and 1 turn them off).  Every variant is compiled first (same random weights, 4 modules, batch
-1), its outputs are compared with the first variant's (max |a - b| / max |a| over the output
-leaves: logits, or with --train the parameter gradients, where leaves whose gradient is
-analytically ~0 show float noise), then the calls alternate, `--reps` each, in forward-reverse
-order.  Prints per variant the median and minimum wall time and process CPU time (user + sys).
-This machine's run-to-run noise is ±15 % between processes; alternating in one process is how
-the session-5 changes in BUILD_NOTES.md ("CPU speed") were measured.  Run it as the `jaxskel`
-command runs (`GLIBC_TUNABLES` from `jaxskel.runtime.cpu_process_env`): it re-executes itself
-with them unless they are set.
+`CIN_MULTIPLE`; 0 and 1 turn them off).  Every variant is compiled first (same random weights,
+4 modules, batch 1), its outputs are compared with the first variant's (max |a - b| / max |a|
+over the output leaves: logits, or with --train the parameter gradients, where leaves whose
+gradient is analytically ~0 show float noise), then the calls alternate, `--reps` each, in
+forward-reverse order.  Prints per variant the median and minimum wall time and process CPU
+time (user + sys).  This machine's run-to-run noise is ±15 % between processes; alternating in
+one process is how the session-5 changes in BUILD_NOTES.md ("CPU speed") were measured.  Run it
+as the `jaxskel` command runs (`GLIBC_TUNABLES` from `jaxskel.runtime.cpu_process_env`): it
+re-executes itself with them unless they are set.
 """
 
 from __future__ import annotations

@@ -123,12 +123,9 @@ def _needs_patch(impl, settings) -> bool:
   return impl not in CONV_IMPLS or any(settings[k] != defaults[k] for k in settings)
 
 
-@contextlib.contextmanager
-def network_formulation(impl: str, **settings):
-  """While active (it must cover the network's tracing: jit's first call or `lower`), every
-  convolution of `jaxskel.model`'s layers is `conv3d(..., impl=impl, **settings)`, whatever
-  the config's conv_impl says.  A formulation jaxskel ships with its default settings changes
-  nothing.  settings: cin_multiple, min_channels."""
+def _install(impl: str, settings: dict):
+  """Replaces `jaxskel.model.conv3d` (see `network_formulation`); returns what it replaced, or
+  None where nothing needed replacing."""
   from jaxskel import model
   unknown = set(settings) - {"cin_multiple", "min_channels"}
   if unknown:
@@ -136,24 +133,35 @@ def network_formulation(impl: str, **settings):
   if impl not in VARIANTS:
     raise SystemExit(f"unknown conv impl {impl!r}: use one of {', '.join(VARIANTS)}")
   if not _needs_patch(impl, settings):
-    yield
-    return
+    return None
   saved = model.conv3d
 
-  def patched(x, kernel, *, impl=None, **kw):
+  def patched(x, kernel, *, impl=None, **kw):  # the config's impl is overridden
     return conv3d(x, kernel, impl=forced, **settings, **kw)
   forced = impl
   model.conv3d = patched
+  return saved
+
+
+@contextlib.contextmanager
+def network_formulation(impl: str, **settings):
+  """While active (it must cover the network's tracing: jit's first call or `lower`), every
+  convolution of `jaxskel.model`'s layers is `conv3d(..., impl=impl, **settings)`, whatever
+  the config's conv_impl says.  A formulation jaxskel ships with its default settings changes
+  nothing.  settings: cin_multiple, min_channels."""
+  saved = _install(impl, settings)
   try:
     yield
   finally:
-    model.conv3d = saved
+    if saved is not None:
+      from jaxskel import model
+      model.conv3d = saved
 
 
 def use(impl: str, **settings) -> str:
   """`network_formulation` for the rest of this process (benchmark scripts); returns
-  `config_impl(impl)`."""
-  network_formulation(impl, **settings).__enter__()
+  `config_impl(impl)`, the conv_impl to build the network's config with."""
+  _install(impl, settings)
   return config_impl(impl)
 
 

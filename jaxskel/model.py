@@ -297,7 +297,10 @@ def init(rng: Array, *, cfg: ModelConfig, batch_size: int = 1) -> tuple[dict, di
   try:
     variables = fn.lower(rng).compile(
         compiler_options={"xla_backend_optimization_level": 0})(rng)
-  except RuntimeError:  # JaxRuntimeError "No such compile option": the ordinary compile
+  except (RuntimeError, TypeError):
+    # RuntimeError (JaxRuntimeError "No such compile option"): an XLA without the option;
+    # TypeError: `rng` is a tracer (`shapes` runs init under eval_shape), which a compiled
+    # executable cannot take.  Either way, the ordinary jitted call.
     variables = fn(rng)
   return variables["params"], variables.get("batch_stats", {})
 

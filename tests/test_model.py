@@ -216,6 +216,31 @@ def test_ab_benchmark_compares_variants():
   assert len(rows) == 4 and all(float(l.split()[1]) > 0 for l in rows), out
 
 
+def test_benchmark_formulations_replace_the_networks_conv(monkeypatch, rng):
+  """benchmarks/conv3d_variants.py runs the network with a formulation jaxskel no longer ships
+  by replacing the conv3d that model.py's layers call, for a `with` block or (`use`) for good."""
+  import gc
+  import sys
+  from pathlib import Path
+  sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+  import conv3d_variants
+
+  original = model.conv3d
+  with conv3d_variants.network_formulation("wide_out"):
+    assert model.conv3d is original  # shipped, with its default settings: nothing to replace
+  with conv3d_variants.network_formulation("slices_out"):
+    assert model.conv3d is not original
+  assert model.conv3d is original
+  monkeypatch.setattr(model, "conv3d", original)  # put back after the test
+  assert conv3d_variants.use("im2col") == "auto"
+  gc.collect()
+  assert model.conv3d is not original
+  x = jnp.asarray(rng.normal(size=(1, 5, 5, 5, 2)), jnp.float32)
+  w = jnp.asarray(rng.normal(size=(3, 3, 3, 2, 3)), jnp.float32)
+  np.testing.assert_allclose(np.asarray(model.conv3d(x, w, impl="xla")),
+                             np.asarray(original(x, w, impl="xla")), rtol=1e-4, atol=1e-4)
+
+
 def test_config_variants():
   no_control = ModelConfig(**{**SMALL.__dict__, "use_control": False, "num_modules": 1})
   p, s = model.init(jax.random.key(0), cfg=no_control)
