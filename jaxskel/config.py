@@ -1,13 +1,16 @@
 """Experiment configs: frozen dataclasses loaded from Python files, with dotted overrides.
 
 A config file (``experiments/configs/NAME.py``) defines ``get_config(arg: str | None)`` returning
-a frozen dataclass tree (usually `jaxskel.train.ExperimentConfig`); ``FILE:ARG`` passes ``ARG``
+a frozen dataclass tree (usually `jaxskel.experiment.ExperimentConfig`); ``FILE:ARG`` passes ``ARG``
 (e.g. ``cpu.py:runlocal``).  Sweeps are generators beside it: ``def sweep_NAME(): yield
 {"optim.lr": 3e-4, ...}`` (or ``SWEEPS = {"name": fn}``).
 
 Overrides are ``--cfg.a.b=VALUE`` (or ``a.b=VALUE``).  VALUE is parsed as a Python literal when it
 is one (``3e-4``, ``True``, ``(16, 24, 36)``, ``'adam'``) and kept as a string otherwise; it must
-fit the field's declared type.  An unknown key is refused with the list of valid keys.
+fit the field's declared type.  An unknown key is refused with the list of valid keys.  The
+overrides of one command are applied together (each dataclass is rebuilt once), so fields that
+a dataclass checks against each other (``model.in_channels`` and ``data.channels``) change in
+one go.
 """
 
 from __future__ import annotations
@@ -236,16 +239,15 @@ def _type_name(hint) -> str:
 
 
 def apply_overrides(cfg: Any, overrides: Iterable[str] | dict) -> Any:
-  """Returns `cfg` with dotted overrides applied (strings 'a.b=v' / '--cfg.a.b=v', or a dict)."""
+  """Returns `cfg` with dotted overrides applied (strings 'a.b=v' / '--cfg.a.b=v', or a dict),
+  all together: each dataclass on the way is rebuilt once, with every change below it, so its
+  checks see the new values at once (a later override of the same key wins)."""
   items = list(overrides.items()) if isinstance(overrides, dict) else [
       _split_override(o) for o in overrides]
-  root = cfg
-  for key, value in items:
-    try:
-      cfg = _replace(cfg, key, value, key)
-    except _UnknownKey as e:
-      raise ConfigError(f"{e}; valid keys: {', '.join(sorted(valid_keys(root)))}") from None
-  return cfg
+  try:
+    return _replace(cfg, dict(items), "")
+  except _UnknownKey as e:
+    raise ConfigError(f"{e}; valid keys: {', '.join(sorted(valid_keys(cfg)))}") from None
 
 
 class _UnknownKey(ConfigError):
@@ -261,24 +263,37 @@ def _split_override(text: str) -> tuple[str, Any]:
   return key.strip(), _parse_value(raw.strip())
 
 
-def _replace(node: Any, key: str, value: Any, full: str) -> Any:
-  head, _, rest = key.partition(".")
-  fields = {f.name: f for f in dataclasses.fields(node)}
-  if head not in fields:
-    raise _UnknownKey(f"unknown config key {full!r}")
-  current = getattr(node, head)
-  if rest:
-    if not dataclasses.is_dataclass(current):
-      raise _UnknownKey(f"unknown config key {full!r}: {head!r} is a value, not a section")
-    return dataclasses.replace(node, **{head: _replace(current, rest, value, full)})
-  if dataclasses.is_dataclass(current):
-    raise ConfigError(f"config key {full!r} is a section; set one of its fields, e.g. "
-                      f"{full}.{dataclasses.fields(current)[0].name}")
-  hint = typing.get_type_hints(type(node))[head]
+def _replace(node: Any, changes: dict[str, Any], prefix: str) -> Any:
+  """`node` with `changes` (dotted keys relative to it → values) applied, one
+  `dataclasses.replace` per dataclass."""
+  if not changes:
+    return node
+  fields = {f.name for f in dataclasses.fields(node)}
+  leaves, sections = {}, {}
+  for key, value in changes.items():
+    head, _, rest = key.partition(".")
+    full = prefix + key
+    if head not in fields:
+      raise _UnknownKey(f"unknown config key {full!r}")
+    current = getattr(node, head)
+    if rest:
+      if not dataclasses.is_dataclass(current):
+        raise _UnknownKey(f"unknown config key {full!r}: {head!r} is a value, not a section")
+      sections.setdefault(head, {})[rest] = value
+    elif dataclasses.is_dataclass(current):
+      raise ConfigError(f"config key {full!r} is a section; set one of its fields, e.g. "
+                        f"{full}.{dataclasses.fields(current)[0].name}")
+    else:
+      leaves[head] = value
+  hints = typing.get_type_hints(type(node)) if leaves else {}
+  new = {head: _coerce(value, hints[head], prefix + head) for head, value in leaves.items()}
+  for head, sub in sections.items():
+    new[head] = _replace(getattr(node, head), sub, f"{prefix}{head}.")
   try:
-    return dataclasses.replace(node, **{head: _coerce(value, hint, full)})
+    return dataclasses.replace(node, **new)
   except (ValueError, TypeError) as e:  # a dataclass's own __post_init__ check
-    raise ConfigError(f"--cfg.{full}={value!r}: {e}") from None
+    named = " ".join(f"--cfg.{prefix}{k}={v!r}" for k, v in changes.items())
+    raise ConfigError(f"{named}: {e}") from None
 
 
 def valid_keys(cfg: Any) -> list[str]:

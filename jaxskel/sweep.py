@@ -55,6 +55,11 @@ def run_sweep(spec: str, workdir: str, *, parallel: int = 1, extra_overrides=(),
       log(f"[{i + 1}/{len(points)}] {os.path.basename(d)}: done")
       continue
     jobs.append((i, p, d))
+  if jobs:  # a missing procedural dataset (data.build_procedural) is built once, up front
+    from jaxskel import train
+
+    for _, p, _ in jobs:
+      train.prepare_data(config_lib.load_config(cfg_spec, _override_args(p) + extra), log=log)
   if parallel <= 1 or runner is not None:
     run = runner or _run_inprocess
     for i, p, d in jobs:

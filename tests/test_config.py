@@ -89,3 +89,71 @@ def test_load_config_and_sweep_from_file(tmp_path):
     config.load_sweep(f"{path}:zz")
   with pytest.raises(ConfigError, match="not found"):
     config.load_config(str(tmp_path / "missing.py"))
+
+
+@dataclasses.dataclass(frozen=True)
+class Paired:
+  """Two fields checked against each other, as ExperimentConfig's model.in_channels and
+  data.channels."""
+  optim: Optim = Optim()
+  model: Model = Model()
+
+  def __post_init__(self):
+    if self.model.modules != len(self.model.dims) + 3 or self.optim.lr > self.model.modules:
+      raise ValueError("modules must be len(dims) + 3 and at least lr")
+
+
+def test_overrides_are_applied_together():
+  """Each dataclass is rebuilt once with all its changes: its cross-field checks see the new
+  values together, in whatever order they are given; a later override of one key wins."""
+  cfg = config.apply_overrides(Paired(), ["model.dims=(1, 2)", "optim.lr=5", "model.modules=5"])
+  assert cfg.model.modules == 5 and cfg.model.dims == (1, 2) and cfg.optim.lr == 5.0
+  cfg = config.apply_overrides(Paired(), ["model.modules=9", "model.dims=(1, 2)",
+                                          "model.modules=5"])
+  assert cfg.model.modules == 5 and cfg.model.dims == (1, 2)
+  with pytest.raises(ConfigError, match=r"--cfg.model.dims=\(1, 2\): modules must be"):
+    config.apply_overrides(Paired(), ["model.dims=(1, 2)"])
+  assert config.apply_overrides(Paired(), []) == Paired()
+
+
+def test_experiment_configs_import_no_jax():
+  """Loading (and checking) every config in experiments/configs imports no jax, flax, optax or
+  grain: the config classes live in jaxskel.experiment."""
+  import subprocess
+  import sys
+  from pathlib import Path
+
+  root = Path(__file__).resolve().parents[1]
+  script = (
+      "import glob, sys\n"
+      "sys.path.insert(0, 'experiments/configs')\n"
+      "from jaxskel import config\n"
+      "for path in sorted(glob.glob('experiments/configs/*.py')):\n"
+      "  if path.endswith('__init__.py'):\n"
+      "    continue\n"
+      "  for arg in ('', ':runlocal'):\n"
+      "    config.load_config(path + arg)\n"
+      "  for name in ('channels', 'modules', 'control'):\n"
+      "    if path.endswith('ablations.py'):\n"
+      "      _, arg, points = config.load_sweep(path + ':' + name)\n"
+      "      for p in points:\n"
+      "        config.load_config(path, [f'--cfg.{k}={v!r}' for k, v in p.items()])\n"
+      "heavy = sorted(m for m in sys.modules if m.split('.')[0] in {'jax', 'flax', 'optax',\n"
+      "                                                                'grain'})\n"
+      "assert not heavy, heavy[:5]\n")
+  subprocess.run([sys.executable, "-c", script], check=True, cwd=root, timeout=300)
+
+
+def test_experiment_config_refuses_in_channels_that_differ_from_the_channels():
+  """No silent rewrite: model.in_channels must equal the number of data.channels; a channel
+  ablation sets both in one command."""
+  from jaxskel import experiment
+
+  with pytest.raises(ValueError, match=r"model.in_channels 5 differs from the 1 data.channels "
+                     r"\(0,\): set model.in_channels=1 too"):
+    experiment.ExperimentConfig(data=experiment.DataConfig(channels=(0,)))
+  with pytest.raises(ConfigError, match="in_channels=2 too"):
+    config.apply_overrides(experiment.ExperimentConfig(), ["data.channels=(0, 3)"])
+  cfg = config.apply_overrides(experiment.ExperimentConfig(),
+                               ["data.channels=(0, 3)", "model.in_channels=2"])
+  assert cfg.model.in_channels == 2 and cfg.data.channels == (0, 3)

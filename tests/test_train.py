@@ -217,12 +217,48 @@ def test_skeleton_metrics_of_exact_and_shifted_maps():
   assert empty["pred_joints"] == 1
 
 
-def test_runlocal_builds_its_dataset_when_missing(tmp_path):
-  """data.build_procedural: a missing dataset is built first (here 3 characters at 16³)."""
+def test_skeleton_metrics_is_the_one_post_processing(tiny):
+  """skeleton_metrics scores the skeleton of `postprocess.voxel_skeleton` on the same maps (no
+  symmetry plane, rooted at the mask's centroid)."""
+  from jaxskel import metrics, nms, postprocess
+  from jaxskel.io.rig import Skeleton
+
+  rng = np.random.default_rng(0)
+  cfg = config.load_config(f"{CPU}:runlocal", overrides(tiny))
+  ex = train.split_source(cfg, "train")[0]
+  g = ex["mask"].shape[0]
+  jp = (rng.uniform(size=(g, g, g)) ** 8).astype(np.float32)
+  bp = rng.uniform(size=(g, g, g)).astype(np.float32)
+  cfg_nms = nms.NMSConfig(threshold=0.2)
+  m = train.skeleton_metrics(jp, bp, ex, nms_cfg=cfg_nms)
+  mask = np.asarray(ex["mask"], bool)
+  joints, parents, _, _ = postprocess.voxel_skeleton(
+      jp, bp, mask, centroid=np.argwhere(mask).mean(0), nms_cfg=cfg_nms)
+  assert m["pred_joints"] == len(joints) > 1
+  valid = np.asarray(ex["joint_valid"], bool)
+  ref = Skeleton(np.asarray(ex["joints"])[valid], np.asarray(ex["parents"])[valid], ())
+  idx = np.argwhere(mask)
+  extent = float((idx.max(0) - idx.min(0) + 1).max())
+  assert m["cd_joint2bone"] == 100 * metrics.cd_joint2bone(Skeleton(joints, parents, ()),
+                                                           ref) / extent
+
+
+def test_prepare_data_builds_the_runlocal_dataset_and_reading_never_does(tmp_path):
+  """data.build_procedural: reading a missing dataset refuses and creates nothing;
+  train.prepare_data builds it (here 3 characters at 16³), once."""
   target = tmp_path / "auto"
   cfg = config.load_config(f"{CPU}:runlocal", overrides(str(target), **{
       "data.build_procedural": 3, "data.batch_size": 1}))
+  with pytest.raises(JaxskelError, match="no dataset at .*prepare_data"):
+    train.train_dataset(cfg)
+  with pytest.raises(JaxskelError, match="no dataset at"):
+    train.fit(cfg, str(tmp_path / "w"), progress=False, log=lambda m: None)
+  assert not target.exists() and not (tmp_path / "w").exists()
+  logged = []
+  assert train.prepare_data(cfg, log=logged.append) == [str(target)]
+  assert len(logged) == 1 and "building 3 procedural characters" in logged[0]
   _, source = train.train_dataset(cfg)
   manifest = json.loads((target / "manifest.json").read_text())
   assert manifest["resolution"] == RESOLUTION and len(source) >= 1
   assert sum(manifest["splits"][s]["records"] for s in manifest["splits"]) >= 3
+  assert train.prepare_data(cfg, log=logged.append) == [] and len(logged) == 1

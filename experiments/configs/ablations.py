@@ -29,12 +29,14 @@ def sweep_modules(arg=None):
 
 
 def sweep_channels(arg=None):
-  """SDF only; SDF + each other feature; all channels (supplementary: input features)."""
-  yield {"data.channels": (0,)}
-  yield {"data.channels": (0, 1, 2)}   # + curvatures
-  yield {"data.channels": (0, 3)}      # + local shape diameter
-  yield {"data.channels": (0, 4)}      # + vertex density
-  yield {"data.channels": (0, 1, 2, 3, 4)}
+  """SDF only; SDF + each other feature; all channels (supplementary: input features).  The
+  network's input width (model.in_channels) is set with the channels."""
+  for channels in ((0,),
+                   (0, 1, 2),         # + curvatures
+                   (0, 3),            # + local shape diameter
+                   (0, 4),            # + vertex density
+                   (0, 1, 2, 3, 4)):
+    yield {"data.channels": channels, "model.in_channels": len(channels)}
 
 
 def sweep_control(arg=None):

@@ -35,9 +35,8 @@ shipped model.
 
 import dataclasses
 
-from jaxskel.model import ModelConfig
-from jaxskel.targets import TargetConfig
-from jaxskel.train import DataConfig, ExperimentConfig, OptimConfig, TrainConfig
+from jaxskel.experiment import (DataConfig, ExperimentConfig, ModelConfig, OptimConfig,
+                                TargetConfig, TrainConfig)
 
 
 def get_config(arg=None):

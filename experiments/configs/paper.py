@@ -10,8 +10,7 @@ it from your dataset's size (records / batch_size × 50).  The authors' code add
 
 import dataclasses
 
-from jaxskel.model import ModelConfig
-from jaxskel.train import DataConfig, ExperimentConfig, OptimConfig, TrainConfig
+from jaxskel.experiment import DataConfig, ExperimentConfig, ModelConfig, OptimConfig, TrainConfig
 
 
 def get_config(arg=None):
