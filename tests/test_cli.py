@@ -13,7 +13,6 @@ import pytest
 
 import jaxskel
 from jaxskel import cli
-from jaxskel.errors import JaxskelError
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
@@ -105,23 +104,25 @@ def test_convert_of_unrigged_glb(tmp_path):
   assert not (tmp_path / "r.txt").exists()
 
 
-def test_host_devices_flag(monkeypatch):
-  """--host-devices rewrites XLA_FLAGS' device count (keeping other flags) and refuses once jax
-  already runs with another count."""
-  import jax
+def test_predict_without_a_model_is_one_line_and_writes_nothing(tmp_path, monkeypatch, capsys):
+  """No shipped model and no --checkpoint: one error line naming the missing model, exit 2,
+  no output (the features are not computed either)."""
+  from jaxskel import features, inference
 
-  from jaxskel import cli as cli_mod
+  monkeypatch.setattr(inference, "default_model_path", lambda: None)
+  monkeypatch.setattr(features, "extract", lambda *a, **k: pytest.fail("features computed"))
+  out = tmp_path / "h.glb"
+  assert cli.main(["predict", str(EXAMPLES / "humanoid.obj"), "-o", str(out)]) == 2
+  captured = capsys.readouterr()
+  lines = captured.err.strip().splitlines()
+  assert len(lines) == 1 and lines[0].startswith("jaxskel: error: predict: no model"), lines
+  assert "--checkpoint" in lines[0] and str(out) in lines[0]
+  assert captured.out == "" and list(tmp_path.iterdir()) == []
 
-  n = jax.device_count()  # the backend starts here, with the suite's flags
-  monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/nonexistent "
-                     "--xla_force_host_platform_device_count=7")
-  cli_mod.set_host_devices(n)
-  assert os.environ["XLA_FLAGS"].split() == ["--xla_dump_to=/nonexistent",
-                                             f"--xla_force_host_platform_device_count={n}"]
-  with pytest.raises(JaxskelError, match="before jax starts"):
-    cli_mod.set_host_devices(n + 1)
-  with pytest.raises(JaxskelError, match="at least 1"):
-    cli_mod.set_host_devices(0)
+
+def test_help_lists_every_command_in_order():
+  names = [a for a in cli.build_parser()._subparsers._group_actions[0].choices]
+  assert tuple(names) == cli.COMMANDS
 
 
 def test_cpu_process_env_merges_glibc_tunables():
@@ -139,20 +140,6 @@ def test_cpu_process_env_merges_glibc_tunables():
   assert model.cpu_malloc_tuned(env) and not model.cpu_malloc_tuned({"OTHER": "x"})
   assert model.cpu_process_env(env) == env
   assert model.cpu_process_env({})["GLIBC_TUNABLES"] == ":".join(model.CPU_GLIBC_TUNABLES)
-
-
-def test_reexec_command_conditions():
-  argv = ["/usr/bin/python3", "-m", "jaxskel", "predict", "m.obj"]
-  linux = dict(orig_argv=argv, platform="linux", libc="glibc", executable="/py")
-  exe, got_argv, env = cli.reexec_command(environ={"A": "1"}, **linux)
-  assert (exe, got_argv, env["A"]) == ("/py", argv, "1")
-  from jaxskel import model
-  assert model.cpu_malloc_tuned(env)
-  assert cli.reexec_command(environ=env, **linux) is None  # already tuned: no loop
-  assert cli.reexec_command(environ={"JAXSKEL_MALLOC": "system"}, **linux) is None
-  assert cli.reexec_command(environ={}, **{**linux, "platform": "darwin"}) is None
-  assert cli.reexec_command(environ={}, **{**linux, "libc": ""}) is None  # musl and others
-  assert cli.reexec_command(environ={}, **{**linux, "orig_argv": []}) is None
 
 
 @pytest.mark.skipif(sys.platform != "linux" or __import__("platform").libc_ver()[0] != "glibc",

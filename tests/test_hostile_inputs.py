@@ -81,13 +81,13 @@ def rig_txt(tmp_path) -> Path:
 @pytest.fixture
 def no_work(monkeypatch):
   """Fails the test if a mesh is loaded: the output must be refused before any work."""
-  from jaxskel.io import gltf, meshes
+  from jaxskel.io import meshes, rigged
 
   def boom(*a, **k):
     raise AssertionError("the command did work before refusing its output")
 
   monkeypatch.setattr(meshes, "load_mesh", boom)
-  monkeypatch.setattr(gltf, "import_rig", boom)
+  monkeypatch.setattr(rigged, "import_rig", boom)
 
 
 # -------------------------------------------------------------- 2. outputs that are inputs
@@ -295,7 +295,9 @@ def test_extreme_coordinates_are_one_line(capsys, tmp_path):
 
 
 def test_python_warnings_become_jaxskel_warning_lines(capsys, tetra, monkeypatch):
-  real = cli._mesh_stats
+  from jaxskel.io import stats
+
+  real = stats.mesh_stats
 
   def noisy(v, f):
     np.float64(1e308) * np.float64(10)  # numpy RuntimeWarning: overflow
@@ -305,7 +307,7 @@ def test_python_warnings_become_jaxskel_warning_lines(capsys, tetra, monkeypatch
     warnings.warn("an empty joint map", PredictionWarning)
     return real(v, f)
 
-  monkeypatch.setattr(cli, "_mesh_stats", noisy)
+  monkeypatch.setattr(stats, "mesh_stats", noisy)
   assert cli.main(["info", str(tetra)]) == 0
   err = capsys.readouterr().err.strip().splitlines()
   assert len(err) == 3 and all(l.startswith("jaxskel: warning: ") for l in err), err

@@ -1,0 +1,186 @@
+"""The ``jaxskel`` command line.
+
+Every user error ends in one line on stderr (``jaxskel: error: FILE: problem``) and exit code 2;
+outputs are written to a temporary name and renamed, so a failure never leaves a half-written
+file.  Set ``JAXSKEL_DEBUG=1`` to see tracebacks.
+
+This module holds what every command shares: the parser (assembled from the command groups'
+``PARSERS``: `mesh`, `predict`, `data`, `evaluate`, `train`), the process settings made before a
+command runs (`jaxskel.runtime`), the protection of its inputs, Python warnings as one line each
+and the one-line error handling.  The commands only parse their arguments and call the library.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import Sequence
+
+import jaxskel
+from jaxskel import runtime
+from jaxskel.cli import data, evaluate, mesh, predict, train
+from jaxskel.cli.common import EXIT_USAGE, Parser, fail  # noqa: F401  (EXIT_USAGE: public)
+from jaxskel.errors import JaxskelError
+
+# The commands in the order `jaxskel --help` lists them.
+COMMANDS = ("info", "convert", "bind", "features", "show", "predict", "data", "evaluate", "train",
+            "sweep", "render", "export-model", "tune")
+
+# Commands that never start jax (no CPU or compilation-cache settings needed).
+_NO_JAX = ("info", "convert", "bind")
+
+
+def build_parser() -> argparse.ArgumentParser:
+  parser = Parser(prog="jaxskel", description=(
+      "Predict and handle animation skeletons for 3D character meshes. "
+      "Errors print one line and exit with code 2."))
+  parser.add_argument("--version", action="version", version=f"jaxskel {jaxskel.__version__}")
+  common = argparse.ArgumentParser(add_help=False)
+  common.add_argument("--max-faces", type=int, default=2_000_000,
+                      help="refuse meshes with more faces or vertices (default 2,000,000)")
+  common.add_argument("--max-bytes", type=float, default=1024,
+                      help="refuse files larger than this many MiB (default 1024)")
+  sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
+  sub.required = True
+  adders = {**mesh.PARSERS, **predict.PARSERS, **data.PARSERS, **evaluate.PARSERS,
+            **train.PARSERS}
+  for name in COMMANDS:
+    adders[name](sub, common)
+  return parser
+
+
+_INPUT_ARGS = ("mesh", "meshes", "input", "skeleton", "volume", "card", "config", "model",
+               "sweep", "checkpoint", "data", "dir", "pred")
+
+
+def _input_files(args) -> list[str]:
+  """Every file the parsed command reads directly (for `jaxskel.io.atomic.protect`): the
+  positional inputs, config files (FILE[:ARG]) and the model.json of a model folder."""
+  out = []
+  for name in _INPUT_ARGS:
+    value = getattr(args, name, None)
+    for v in value if isinstance(value, (list, tuple)) else [value]:
+      if not isinstance(v, str) or not v:
+        continue
+      if os.path.isdir(v):
+        out.append(os.path.join(v, "model.json"))
+      elif os.path.isfile(v):
+        out.append(v)
+      elif ":" in v:
+        out.append(v.rsplit(":", 1)[0].split("@")[0])
+  return [p for p in out if os.path.isfile(p)]
+
+
+def _primary_input(args) -> str | None:
+  for name in _INPUT_ARGS:
+    value = getattr(args, name, None)
+    if isinstance(value, (list, tuple)):
+      value = value[0] if value else None
+    if isinstance(value, str) and value:
+      return value
+  return None
+
+
+def _where(args) -> str | None:
+  """The file the command was working on (`common.working_on`), else its first input."""
+  if args is None:
+    return None
+  return getattr(args, "working_on", None) or _primary_input(args)
+
+
+class _Warnings:
+  """Collects Python warnings (numpy's RuntimeWarnings, library UserWarnings) during a command
+  instead of letting Python print them with file names and source lines: each distinct one
+  becomes a single ``jaxskel: warning: ...`` line when the command succeeds (a failing command
+  prints its one error line only)."""
+
+  def __init__(self):
+    self.seen: dict[tuple[str, str], int] = {}
+
+  def __enter__(self):
+    import warnings
+
+    self._ctx = warnings.catch_warnings()  # the filters stay as they are (libraries' own too)
+    self._ctx.__enter__()
+    warnings.showwarning = self._show
+    return self
+
+  def _show(self, message, category, filename, lineno, file=None, line=None):
+    text = " ".join(str(message).split())
+    if issubclass(category, RuntimeWarning) and "encountered" in text:
+      text = f"numerical problem: {text} (extreme or degenerate input values)"
+    elif not (category.__module__ or "").startswith("jaxskel"):
+      text = f"{category.__name__}: {text}"
+    key = (category.__name__, text)
+    self.seen[key] = self.seen.get(key, 0) + 1
+
+  def __exit__(self, *exc):
+    self._ctx.__exit__(*exc)
+    return False
+
+  def print(self, where: str | None) -> None:
+    prefix = f"{where}: " if where else ""
+    for (_, text), n in self.seen.items():
+      print(f"jaxskel: warning: {prefix}{text}" + (f" ({n} times)" if n > 1 else ""),
+            file=sys.stderr)
+
+
+def _out_of_memory(e: BaseException) -> bool:
+  return isinstance(e, MemoryError) or (
+      type(e).__name__ in ("XlaRuntimeError", "JaxRuntimeError") and "RESOURCE_EXHAUSTED" in
+      str(e))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  if argv is None:  # the `jaxskel` program itself (not a call from Python): tune malloc first
+    cmd = runtime.reexec_command()
+    if cmd is not None:
+      try:
+        os.execve(*cmd)
+      except OSError:
+        pass  # run with the system settings
+  from jaxskel.io import atomic
+
+  parser = build_parser()
+  args = None
+  caught = _Warnings()
+  try:
+    args, unknown = parser.parse_known_args(argv)
+    if unknown and not getattr(args, "allow_unknown", False):
+      parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+    args.unknown = unknown
+    args.working_on = None
+    runtime.quiet_absl()
+    if getattr(args, "host_devices", None):
+      runtime.set_host_devices(args.host_devices)  # before jax creates its CPU client
+    if args.command not in _NO_JAX:
+      runtime.configure_cpu()  # before jax starts its CPU client
+      runtime.enable_compilation_cache()
+    with caught, atomic.protected_inputs(_input_files(args)):
+      rc = int(args.run(args) or 0)
+    caught.print(_where(args))
+    return rc
+  except SystemExit as e:
+    return int(e.code or 0) if not isinstance(e.code, str) else fail(e.code)
+  except JaxskelError as e:
+    return fail(str(e))
+  except KeyboardInterrupt:
+    print("jaxskel: interrupted", file=sys.stderr)
+    return 130
+  except Exception as e:  # the last line of defence: no traceback unless asked for
+    # (MemoryError is an Exception too)
+    if _out_of_memory(e):
+      where = _where(args)
+      return fail(f"{where + ': ' if where else ''}out of memory (try a lower --resolution, "
+                  "a smaller mesh or a smaller --max-faces)")
+    if os.environ.get("JAXSKEL_DEBUG"):
+      raise
+    first = str(e).splitlines()[0] if str(e) else ""
+    print(f"jaxskel: internal error: {type(e).__name__}: {first} "
+          "(set JAXSKEL_DEBUG=1 for the traceback; please report it)", file=sys.stderr)
+    return 1
+
+
+def entry() -> None:
+  sys.exit(main())

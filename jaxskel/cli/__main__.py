@@ -1,0 +1,5 @@
+"""``python -m jaxskel.cli``: the same as the ``jaxskel`` command."""
+
+from jaxskel.cli import entry
+
+entry()

@@ -1,0 +1,223 @@
+"""The ``jaxskel evaluate`` and ``jaxskel tune`` commands: the paper's metrics of predictions
+(a model, stored NAME.json files or a learning-free baseline) against reference rigs, and the
+grid search of the post-processing on held-out characters."""
+
+from __future__ import annotations
+
+import os
+from typing import Callable
+
+from jaxskel.cli.common import (check_out, distinct_outputs, floats, load_cfg, load_mesh,
+                                warn_as_lines, warn_features, working_on)
+from jaxskel.errors import InputError, JaxskelError
+
+
+def _warn_geometric(name: str, fn):
+  from jaxskel.baselines import GeometricWarning
+
+  return warn_as_lines(fn, GeometricWarning, prefix=f"{name}: ")
+
+
+def evaluation_pairs(data: str, limit: int | None = None) -> list[tuple[str, str, str]]:
+  """(name, NAME.obj, NAME_rig.txt) of every rigged OBJ in `data` (`rig.rigged_obj_pairs`)."""
+  from jaxskel.io.rig import rigged_obj_pairs
+
+  if limit is not None and limit < 1:
+    raise JaxskelError(f"--limit must be at least 1, got {limit}")
+  return rigged_obj_pairs(data, limit)
+
+
+def evaluation_predictor(args) -> tuple[Callable, str]:
+  """(predict(name, mesh) → Skeleton, default table label) for the evaluate command's
+  --checkpoint, --pred or --baseline."""
+  from jaxskel.io import export
+
+  if args.checkpoint is None and (args.mst_cost is not None or args.no_symmetry):
+    raise JaxskelError("evaluate: --mst-cost and --no-symmetry apply to --checkpoint "
+                       "predictions only")
+  if args.baseline:
+    from jaxskel import baselines
+
+    def geometric(name, mesh):
+      return _warn_geometric(name, lambda: baselines.geometric_skeleton(mesh))
+
+    return geometric, args.baseline
+  if args.checkpoint:
+    import dataclasses
+
+    from jaxskel import inference as predict_lib
+    from jaxskel import mst
+
+    path = args.checkpoint
+    if path == "default":
+      path = predict_lib.default_model_path()
+      if path is None:
+        raise JaxskelError("evaluate: --checkpoint default: this installation has no default "
+                           "model; pass a training workdir or an exported model")
+    model = predict_lib.load_model(path)
+    # the model's tuned post-processing (its card), with the ablation switches on top
+    cfg = dataclasses.replace(predict_lib.model_config(model),
+                              mst=mst.MSTConfig(cost=args.mst_cost or "bone"),
+                              use_symmetry=not args.no_symmetry)
+
+    def network(name, mesh):
+      return warn_features(lambda: predict_lib.predict(mesh, model=model, control=args.control,
+                                                       cfg=cfg)).skeleton
+
+    label = args.checkpoint + "".join(
+        [" (Euclidean MST)" if args.mst_cost == "euclidean" else "",
+         " (no symmetry)" if args.no_symmetry else ""])
+    return network, label
+  if not os.path.isdir(args.pred):
+    raise InputError(args.pred, "not a directory (--pred takes a folder of NAME.json "
+                     "predictions)")
+
+  def stored(name, mesh):
+    path = os.path.join(args.pred, name + ".json")
+    if not os.path.exists(path):
+      raise InputError(path, f"no prediction for {name}")
+    return export.read_skeleton_json(path)
+
+  return stored, args.pred
+
+
+def cmd_evaluate(args) -> int:
+  import csv
+  import io
+
+  from jaxskel import metrics
+  from jaxskel.io import atomic, export, rig
+
+  check_out(args.output, (".csv",), "table")
+  if args.save_pred:
+    atomic.check_output_dir(args.save_pred, what="--save-pred folder")
+  pairs = evaluation_pairs(args.data, args.limit)
+  atomic.protect(p for _, obj, rig_path in pairs for p in (obj, rig_path))
+  check_out(args.output, (".csv",), "table")  # again, now that the data files are known
+  if args.save_pred:
+    for name, _, _ in pairs:
+      check_out(os.path.join(args.save_pred, name + ".json"), what="prediction")
+  predict_fn, label = evaluation_predictor(args)
+  if args.save_pred:
+    atomic.make_output_dir(args.save_pred, what="--save-pred folder")
+  rows = []
+  from jaxskel.progress import Progress
+
+  bar = Progress(len(pairs), "evaluating", unit="characters")
+  for name, obj, rig_path in pairs:
+    working_on(args, obj)
+    mesh = load_mesh(obj, args)
+    ref = rig.read_rig_info(rig_path).skeleton
+    pred = predict_fn(name, mesh)
+    if args.save_pred:
+      export.write_skeleton_json(os.path.join(args.save_pred, name + ".json"), pred)
+    m = metrics.evaluate(pred, ref, mesh)
+    rows.append({"name": name, **{k: round(v, 4) for k, v in m.items()}})
+    bar.update(extra=name)
+  bar.close()
+  buf = io.StringIO()
+  w = csv.DictWriter(buf, fieldnames=["name", *metrics.COLUMNS])
+  w.writeheader()
+  w.writerows(rows)
+  atomic.write_text(args.output, buf.getvalue())
+  print(metrics.mean_table(rows, label=args.label or label))
+  if args.save_pred:
+    print(f"wrote {len(rows)} predictions to {args.save_pred}")
+  print(f"wrote {args.output}")
+  return 0
+
+
+def cmd_tune(args) -> int:
+  from jaxskel import inference, tune
+
+  path = inference.default_model_path() if args.checkpoint == "default" else args.checkpoint
+  if path is None:
+    raise JaxskelError("tune: no model ships with this installation; pass --checkpoint DIR")
+  from jaxskel.io import atomic
+  from jaxskel.io import rig as rig_lib
+
+  md = os.path.splitext(args.output)[0] + ".md"
+  try:
+    atomic.protect(p for _, obj, r in rig_lib.rigged_obj_pairs(args.data, args.limit)
+                   for p in (obj, r))
+  except JaxskelError:
+    pass  # reported below, by tune.characters_in
+  check_out(args.output, (".csv",), "table")
+  check_out(md, what="table (.md beside the .csv)")
+  distinct_outputs(args.output, md)
+  working_on(args, path)
+  model = inference.load_model(path)
+  given = {k: getattr(args, k) for k in ("sigmas", "thresholds", "controls", "bandwidths")
+           if getattr(args, k) is not None}
+  grid = tune.TuneGrid(**given)  # the rest: TuneGrid's defaults
+  if args.limit is not None and args.limit < 1:
+    raise JaxskelError(f"--limit must be at least 1, got {args.limit}")
+  working_on(args, args.data)
+  chars = tune.characters_in(args.data, limit=args.limit, load_cfg=load_cfg(args))
+  print(f"tuning on {len(chars)} characters, {grid.size} grid points")
+  from jaxskel.progress import Progress
+
+  bar = Progress(len(chars), "tuning", unit="characters")
+  rows = warn_features(lambda: tune.tune(chars, model=model, grid=grid,
+                                         log=lambda m: bar.update(extra=m.split(":")[0])))
+  bar.close()
+  print(tune.write_table(rows, args.output), end="")
+  best = tune.best_row(rows, metric=args.metric)
+  print(f"best {args.metric}: {best[args.metric]:.3f} at "
+        + ", ".join(f"{k} {best[k]:g}" for k in tune.KEYS)
+        + f" ({best['joints']:.1f} joints on average); wrote {args.output}")
+  return 0
+
+
+def add_evaluate(sub, common) -> None:
+  p = sub.add_parser("evaluate", parents=[common], help="compare predicted and reference "
+                     "skeletons (the paper's metrics)", description="Evaluate every NAME.obj + "
+                     "NAME_rig.txt in --data against predictions (a model, NAME.json files or "
+                     "a learning-free baseline).")
+  p.add_argument("--data", required=True, help="folder of NAME.obj + NAME_rig.txt")
+  g = p.add_mutually_exclusive_group(required=True)
+  g.add_argument("--checkpoint", help="predict with this model: a training workdir, its "
+                 "checkpoints folder or an exported model ('default': the shipped model)")
+  g.add_argument("--pred", help="folder of NAME.json predictions")
+  g.add_argument("--baseline", choices=("geometric",), help="a learning-free baseline: "
+                 "'geometric' (mesh-contraction curve skeleton made a tree, jaxskel.baselines)")
+  p.add_argument("--control", type=float, default=None)
+  p.add_argument("--mst-cost", choices=("bone", "euclidean"), default=None,
+                 help="with --checkpoint: the MST edge cost, bone (-sum log P_bone, the paper; "
+                 "default) or euclidean (the supplementary ablation)")
+  p.add_argument("--no-symmetry", action="store_true", help="with --checkpoint: no symmetry "
+                 "averaging of the probability maps")
+  p.add_argument("--limit", type=int, default=None, metavar="N",
+                 help="only the first N characters (sorted by name)")
+  p.add_argument("--save-pred", default=None, metavar="DIR", help="also write each predicted "
+                 "skeleton as DIR/NAME.json (reusable with --pred)")
+  p.add_argument("--label", default=None, help="row label of the printed table")
+  p.add_argument("-o", "--output", required=True, help="per-model CSV")
+  p.set_defaults(run=cmd_evaluate)
+
+
+def add_tune(sub, common) -> None:
+  p = sub.add_parser("tune", parents=[common], help="grid-search soft-NMS σ and threshold, the "
+                     "granularity and the density bandwidth on held-out characters",
+                     description="Tune the post-processing on every NAME.obj + NAME_rig.txt in "
+                     "--data (e.g. a validation split exported with `jaxskel data export`); "
+                     "writes OUT.csv and OUT.md with the mean metrics of every grid point.")
+  p.add_argument("--data", required=True, help="folder of NAME.obj + NAME_rig.txt")
+  p.add_argument("--checkpoint", default="default",
+                 help="a training workdir or exported model (default: the shipped model)")
+  p.add_argument("-o", "--output", required=True, help="output .csv (a .md is written beside)")
+  p.add_argument("--sigmas", type=floats, default=None,
+                 help="soft-NMS σ values in voxels, comma-separated (default 2.5,3.5,4.5,6)")
+  p.add_argument("--thresholds", type=floats, default=None,
+                 help="soft-NMS stop thresholds (default 0.005,0.013,0.03,0.06)")
+  p.add_argument("--controls", type=floats, default=None,
+                 help="granularities in [0, 1] (default 0,0.02,0.05,0.1)")
+  p.add_argument("--bandwidths", type=floats, default=None,
+                 help="vertex-density bandwidths in mean edge lengths; each recomputes the "
+                 "features (default 10, the paper's)")
+  p.add_argument("--metric", default="cd_joint", help="the metric that picks the best point")
+  p.add_argument("--limit", type=int, default=None, help="the first N characters only")
+  p.set_defaults(run=cmd_tune)
+
+
+PARSERS = {"evaluate": add_evaluate, "tune": add_tune}
