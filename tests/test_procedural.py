@@ -319,7 +319,7 @@ def _first(category: str, want, start: int = 0) -> int:
 
 @pytest.fixture(scope="module")
 def traited():
-  from jaxskel.data import procedural_traits as T
+  from jaxskel.data.procedural import traits as T
 
   specs = {
       "chibi": ("humanoid", lambda t: t.get("chibi") and len(t) == 1),
@@ -368,7 +368,7 @@ def _components_around(ch, point) -> set[int]:
 def test_trait_rates():
   """Each trait at about its rate (binomial, 3 sigma) over 40 seeds; ordinary characters stay
   common."""
-  from jaxskel.data import procedural_traits as T
+  from jaxskel.data.procedural import traits as T
 
   for cat in ("humanoid", "biped", "quadruped", "blob"):
     traits = [P.sample_traits(s, category=cat) for s in range(40)]

@@ -8,7 +8,8 @@ body.  Each trait is a seeded random choice made from its own stream
 ordinary characters stay the majority.  `draw` picks the traits before the category builder
 runs (the builders read ``b.traits``); `finish` adds the props after it; `cloth_shells` makes
 the clothes once the body is meshed (their skin weights are copied from the nearest body
-vertices, as artists transfer weights).
+vertices, as artists transfer weights).  The wings themselves are drawn by
+`jaxskel.data.procedural.wings` (which the base zoo's winged creatures share).
 
 Shell rules: every joint lies inside the union of the closed shells (floating hands and feet
 are their own implicit components with their joint inside; a prop is skinned to the hand, or
@@ -18,9 +19,10 @@ to one joint inside its grip); clothes are open shells, listed in ``meta["shells
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
+
+from jaxskel.data.procedural.builder import raw_parts
+from jaxskel.data.procedural.parts import _Parts, _bent_points, _frame, _tube, _unit, _uv_sphere
 
 # Per-category probability of each trait.  floating_feet is conditional on floating hands
 # (a character with floating feet and real arms is rare: `floating_feet_alone`).
@@ -75,17 +77,11 @@ def draw(b, category: str) -> dict:
 # ============================================================================== geometry helpers
 
 
-def _P():
-  from jaxskel.data import procedural
-
-  return procedural
-
-
 def current_parts(b):
   """The implicit parts built so far, in world coordinates (not thickened)."""
   if len(b.cones) + len(b.ells) == 0:
     return None
-  return _P().raw_parts(b, b.cfg.blend)
+  return raw_parts(b, b.cfg.blend)
 
 
 def clear_of_body(b, pts_local, margin: float, push, step: float = 0.01,
@@ -96,7 +92,7 @@ def clear_of_body(b, pts_local, margin: float, push, step: float = 0.01,
   off = np.zeros(3)
   if parts is None:
     return off
-  push = _P()._unit(push)
+  push = _unit(push)
   pts_local = np.asarray(pts_local, np.float64).reshape(-1, 3)
   for _ in range(max_steps):
     d = parts.distances(b.M(pts_local + off)).min()
@@ -104,47 +100,6 @@ def clear_of_body(b, pts_local, margin: float, push, step: float = 0.01,
       break
     off = off + push * max(step, 0.5 * (margin - d))
   return off
-
-
-# ================================================================================== wings
-
-
-def feather_wing(b, parent: int, root, P: dict) -> None:
-  """A feathered wing on a non-bird: three bones up-out from the back, a row of flat feather
-  ellipsoids hanging back and down from them (owned by the bone they hang from)."""
-  pr = _P()
-  s, r = P["span"], P["r"]
-  root = np.asarray(root, np.float64)
-  w1 = b.joint("wing1", parent, root)
-  p2 = root + np.array([0.3, 0.22 + 0.2 * P["lift"], -0.1 - 0.1 * P["sweep"]]) * s
-  w2 = b.joint("wing2", w1, p2)
-  p3 = p2 + np.array([0.36, 0.04 + 0.1 * P["lift"], -0.04 - 0.1 * P["sweep"]]) * s
-  w3 = b.joint("wing3", w2, p3)
-  tip = p3 + np.array([0.3, -0.02, -0.06]) * s
-  b.bone(w1, w2, r * 1.2, r)
-  b.bone(w2, w3, r, r * 0.8)
-  b.cone(w3, b.L(w3), tip, r * 0.8, r * 0.5)
-  b.end("wing_end", w3, b.L(w3) + (tip - b.L(w3)) * 0.8)
-  thick = max(r * 0.35, 0.005)
-  bones = [(w1, b.L(w1), b.L(w2)), (w2, b.L(w2), b.L(w3)), (w3, b.L(w3), tip)]
-  n_f = 7
-  for k in range(n_f):
-    f = (k + 0.5) / n_f
-    seg = min(int(f * 3), 2)
-    owner, a, c = bones[seg]
-    g = f * 3 - seg
-    base = a + (c - a) * g
-    length = P["chord"] * (1.0 + 0.6 * f)          # longer primaries toward the tip
-    d = pr._unit(np.array([0.25 * f, -1.0, -0.45 - 0.5 * f]))
-    b.ell_seg(owner, base - d * r, base + d * length, P["chord"] * 0.22, thick,
-              lateral=c - a, extend=1.05)
-
-
-def add_wings(b, parent: int, root, kind: str, span: float) -> None:
-  pr = _P()
-  WP = pr._wing_params(b, span, "bat" if kind == "bat" else "feather")
-  fn = pr._bat_wing if kind == "bat" else feather_wing
-  b.pair(lambda sx, tag: fn(b, parent, root, WP))
 
 
 # ================================================================================= antlers
@@ -155,7 +110,6 @@ def antler_pair(b, head: int, origin, base, d, *, length: float, radius: float,
   """Branching antlers (instead of horns): a main beam of tubes with 2-4 tines branching up
   and forward, every branch its own closed tube overlapping the beam; rigged antlers have one
   joint inside the beam."""
-  pr = _P()
   del state, curl
   r = b.trng
   length = length * r.uniform(1.1, 1.8)
@@ -166,31 +120,31 @@ def antler_pair(b, head: int, origin, base, d, *, length: float, radius: float,
   tine_at = np.sort(r.uniform(0.25, 0.9, n_tines))
   rigged = r.random() < 0.35
   origin, base = np.asarray(origin, np.float64), np.asarray(base, np.float64)
-  d = pr._unit(np.asarray(d, np.float64) * (1.0, 1.0, 0.0) + (0.0, 0.0, -0.3))
+  d = _unit(np.asarray(d, np.float64) * (1.0, 1.0, 0.0) + (0.0, 0.0, -0.3))
 
   def antler(sx: float, tag: str) -> None:
     flip = np.array([sx, 1.0, 1.0])
     dd = d * flip
     start = origin + base * flip - dd * radius * 1.2
-    pts = pr._bent_points(start, dd, length, 8, (0.0, 0.0, 1.0), -sx * (50.0 + lean))
+    pts = _bent_points(start, dd, length, 8, (0.0, 0.0, 1.0), -sx * (50.0 + lean))
     radii = np.linspace(radius, radius * 0.3, len(pts))
     owner = head
     if rigged:
       owner = b.joint("antler" + tag, head, pts[2])
       b._touch(owner, radius * 0.8)
       b.end("antler_end" + tag, owner, pts[-2])
-    v, f, _ = pr._tube(np.asarray(pts), radii, sections=8)
+    v, f, _ = _tube(np.asarray(pts), radii, sections=8)
     b.rigid_mesh(owner, v, f, kind="antler")
     for k in range(n_tines):
       t = tine_at[k] * (len(pts) - 1)
       i = min(int(t), len(pts) - 2)
       p0 = pts[i] + (pts[i + 1] - pts[i]) * (t - i)
       rr = float(np.interp(t, np.arange(len(pts)), radii))
-      td = pr._unit(np.array([0.2 * sx, 1.0, 0.6 if k % 2 == 0 else -0.2]))
-      tp = pr._bent_points(p0 - td * rr * 0.5, td, length * tine_len[k], 4, (1.0, 0.0, 0.0),
-                           -20.0)
-      tv, tf, _ = pr._tube(np.asarray(tp), np.linspace(rr * 0.85, rr * 0.25, len(tp)),
-                           sections=6)
+      td = _unit(np.array([0.2 * sx, 1.0, 0.6 if k % 2 == 0 else -0.2]))
+      tp = _bent_points(p0 - td * rr * 0.5, td, length * tine_len[k], 4, (1.0, 0.0, 0.0),
+                        -20.0)
+      tv, tf, _ = _tube(np.asarray(tp), np.linspace(rr * 0.85, rr * 0.25, len(tp)),
+                        sections=6)
       b.rigid_mesh(owner, tv, tf, kind="antler")
 
   b.pair(antler)
@@ -212,7 +166,7 @@ def float_eye(b, c_local, radius: float) -> np.ndarray:
     e = np.zeros(3)
     e[a] = eps
     g[a] = (parts.value(b.M(c + e)[None])[0] - parts.value(b.M(c - e)[None])[0])
-  out = _P()._unit(g) if np.linalg.norm(g) > 0 else np.array([0.0, 0.0, 1.0])
+  out = _unit(g) if np.linalg.norm(g) > 0 else np.array([0.0, 0.0, 1.0])
   off = clear_of_body(b, c[None], radius * 1.3, out, step=0.2 * radius)
   return c + off
 
@@ -270,22 +224,21 @@ def _prop_owner(b, hand: dict, name: str, grip) -> int:
 
 
 def _weapon(b, H: dict, kind: str, r) -> None:
-  pr = _P()
   c, s, n, d2 = H["centre"], H["thumb"], H["back"], H["along"]
   th = H["thick"]
   grip_r = max(0.6 * th, 0.006)
   if kind == "sword":
-    a = pr._unit(s + np.array([0.0, r.uniform(0.3, 0.9), 0.0]))
+    a = _unit(s + np.array([0.0, r.uniform(0.3, 0.9), 0.0]))
     blade = r.uniform(0.3, 0.5)
     bw = r.uniform(0.018, 0.03)
     owner = _prop_owner(b, H, "prop.R", c)
     g0, g1 = c - a * H["width"] * 1.4, c + a * H["width"] * 1.3
-    v, f, _ = pr._tube(np.linspace(g0, g1, 6), [grip_r] * 6, sections=8)
+    v, f, _ = _tube(np.linspace(g0, g1, 6), [grip_r] * 6, sections=8)
     b.rigid_mesh(owner, v, f)
     b.box_seg(owner, g1 - a * 0.006, g1 + a * 0.012, bw * 2.2, grip_r * 1.3,
-              lateral=pr._unit(np.cross(a, n)), rounding=0.4, n=2)
+              lateral=_unit(np.cross(a, n)), rounding=0.4, n=2)
     b.box_seg(owner, g1, g1 + a * blade, bw, max(0.004, grip_r * 0.45),
-              lateral=pr._unit(np.cross(a, n)), rounding=0.3, n=2)
+              lateral=_unit(np.cross(a, n)), rounding=0.3, n=2)
     b.sphere(owner, g0 - a * grip_r, grip_r * 1.5, n=6)
   elif kind == "staff":
     up = np.array([0.0, 1.0, 0.0])
@@ -293,30 +246,29 @@ def _weapon(b, H: dict, kind: str, r) -> None:
     top = c[1] + r.uniform(0.25, 0.45)
     owner = _prop_owner(b, H, "prop.R", c)
     p0, p1 = np.array([c[0], low, c[2]]), np.array([c[0], top, c[2]])
-    v, f, _ = pr._tube(np.stack([p0, c, p1]), [grip_r * 0.9, grip_r, grip_r * 0.9],
-                       sections=8)
+    v, f, _ = _tube(np.stack([p0, c, p1]), [grip_r * 0.9, grip_r, grip_r * 0.9],
+                    sections=8)
     b.rigid_mesh(owner, v, f)
     b.sphere(owner, p1 + up * grip_r * 2.0, grip_r * r.uniform(2.5, 3.5), n=8)
   else:  # gun: a grip in the fist, a barrel forward above it
     owner = _prop_owner(b, H, "prop.R", c)
-    fwd = pr._unit(np.array([0.0, 0.0, 1.0]) + 0.2 * s)
+    fwd = _unit(np.array([0.0, 0.0, 1.0]) + 0.2 * s)
     L = r.uniform(0.12, 0.22)
     b.box_seg(owner, c - n * th * 0.3 - d2 * H["length"] * 0.25,
               c - n * th * 0.3 + d2 * H["length"] * 0.25, grip_r * 1.4, grip_r * 0.9,
               lateral=fwd, rounding=0.3, n=2)
     top = c + n * th * 0.6
     b.box_seg(owner, top - fwd * L * 0.2, top + fwd * L, grip_r * 1.6, grip_r * 1.2,
-              lateral=pr._unit(np.cross(fwd, np.array([0.0, 1.0, 0.0]))), rounding=0.3, n=2)
+              lateral=_unit(np.cross(fwd, np.array([0.0, 1.0, 0.0]))), rounding=0.3, n=2)
 
 
 def _shield(b, H: dict, r) -> None:
-  pr = _P()
   c, nrm = H["centre"], H["back"]
   rad = r.uniform(0.1, 0.16)
   half_t = max(0.008, H["thick"] * 0.5)
   owner = _prop_owner(b, H, "shield.L", c)
   centre = c + nrm * (H["thick"] * 0.9 + half_t * 0.5)
-  F = pr._frame(nrm, (0.0, 1.0, 0.0))
+  F = _frame(nrm, (0.0, 1.0, 0.0))
   if r.random() < 0.5:
     b.sphere(owner, centre, rad, n=10, radii=(rad, rad, half_t), R=F)
   else:
@@ -392,8 +344,7 @@ def _torso_and_legs(b, parts):
                    for o in parts.owner])
   C = parts.num_cones
   kc, ke = keep[:C], keep[C:]
-  P = _P()
-  return P._Parts(parts.ca[kc], parts.cb[kc], parts.cra[kc], parts.crb[kc], parts.ec[ke],
+  return _Parts(parts.ca[kc], parts.cb[kc], parts.cra[kc], parts.crb[kc], parts.ec[ke],
                   parts.eR[ke], parts.er[ke], parts.owner[keep], parts.size[keep], parts.blend)
 
 
@@ -460,9 +411,8 @@ def _cape(B, parts, rows, r):
 
 
 def _hood(B, rows, r):
-  pr = _P()
   c, radii = B["head_c"], B["head_r"]
-  v, f = pr._uv_sphere(np.zeros(3), 1.0, max(8, rows // 2 + 4))
+  v, f = _uv_sphere(np.zeros(3), 1.0, max(8, rows // 2 + 4))
   keep_v = ~((v[:, 2] > r.uniform(0.1, 0.3)) & (v[:, 1] < 0.7)) & (v[:, 1] > -0.8)
   f = f[keep_v[f].all(1)]
   used = np.zeros(len(v), bool)
