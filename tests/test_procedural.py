@@ -237,9 +237,11 @@ def test_generate_many_resumes(tmp_path, monkeypatch):
                                           for i in range(3)]
   first = {p: p.read_bytes() for p in paths}
   paths[4].unlink()  # interrupt: character 1 lost its rig file
+  from jaxskel.data.procedural import generator  # where generate_many looks generate up
+
   made = []
   real = P.generate
-  monkeypatch.setattr(P, "generate", lambda *a, **k: made.append(a) or real(*a, **k))
+  monkeypatch.setattr(generator, "generate", lambda *a, **k: made.append(a) or real(*a, **k))
   again = P.generate_many(3, 5, category="robot", out_dir=tmp_path, cfg=cfg)
   assert again == paths and len(made) == 1
   assert all(p.read_bytes() == first[p] for p in paths)
