@@ -101,6 +101,23 @@ class Checkpointer:
           return None
     return None
 
+  def restore_saved(self, step: int) -> tuple[Any, dict] | None:
+    """Checkpoint `step` as it was saved, without an abstract tree: (state as nested dicts of
+    arrays, meta), or None when it cannot be loaded.  What reads only the parameters of a run
+    (`jaxskel.inference.load_model`) uses it, so that it needs neither the optimizer nor the
+    train state's class."""
+    try:
+      verify_store(os.path.join(self.directory, str(step), "state"))
+      restored = self.manager.restore(step, args=ocp.args.Composite(
+          state=ocp.args.StandardRestore(None), meta=ocp.args.JsonRestore()))
+      state, meta = restored["state"], restored["meta"]
+      _check_finite(state)
+      return state, dict(meta or {})
+    except Exception as e:  # corrupt or incompatible: never load it half
+      first = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
+      self.log(f"jaxskel: skipping checkpoint {step} in {self.directory}: cannot load it ({first})")
+      return None
+
   def restore_meta(self, step: int | None = None) -> dict | None:
     s = self.latest_step() if step is None else step
     if s is None:

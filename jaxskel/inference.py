@@ -78,7 +78,7 @@ def default_model_path() -> str | None:
 def load_model(path: str | os.PathLike, *, step: int | None = None) -> LoadedModel:
   """A trained model from a training workdir, its checkpoints folder, or an exported model
   folder (``model.json`` + ``params/``, as shipped inside the package)."""
-  from jaxskel import checkpoint, config, train
+  from jaxskel import checkpoint, config, experiment
 
   path = os.fspath(path)
   if os.path.lexists(os.path.join(path, "model.json")):
@@ -102,13 +102,17 @@ def load_model(path: str | os.PathLike, *, step: int | None = None) -> LoadedMod
     if not meta or not isinstance(meta.get("config"), dict):
       raise InputError(path, f"checkpoint {s} has no readable config")
     cfg = _config_of(path, f"checkpoint {s}", lambda: config.from_dict(
-        train.ExperimentConfig, meta["config"]))
-    restored = c.restore(train.abstract_state(cfg=cfg), step=s)
+        experiment.ExperimentConfig, meta["config"]))
+    # As saved (no abstract tree): only the parameters are kept, so reading a run needs
+    # neither the optimizer nor the train state's class (the train layer sits above this one).
+    restored = c.restore_saved(s)
   if restored is None:
     why = problems[-1].split("cannot load it", 1)[-1].strip(" ()") if problems else ""
     raise InputError(path, f"checkpoint {s} cannot be loaded{': ' + why if why else ''}")
   state = restored[0]
-  return LoadedModel(state.params, state.batch_stats, cfg.model, tuple(cfg.data.channels),
+  if not isinstance(state, dict) or not {"params", "batch_stats"} <= set(state):
+    raise InputError(path, f"checkpoint {s} is not a jaxskel train state")
+  return LoadedModel(state["params"], state["batch_stats"], cfg.model, tuple(cfg.data.channels),
                      f"{ck}@{s}")
 
 
@@ -266,14 +270,18 @@ def model_config(model: LoadedModel) -> PredictConfig:
 
 def predict(mesh: Mesh, *, model: LoadedModel, control: float | None = None,
             cfg: PredictConfig | None = None, volume=None,
-            reuse: Prediction | None = None) -> Prediction:
+            reuse: Prediction | None = None, path: str | None = None,
+            welded: bool = False) -> Prediction:
   """Predicts the skeleton of `mesh` (any coordinates; the result is in the same ones).
 
   `volume`: precomputed features (`jaxskel.features.extract` at the model's grid).
   `control`: the granularity in [0, 1] (None: ``cfg.control``).  `cfg`: None takes the
   model's tuned post-processing (`model_config`).  `reuse`: a previous prediction of the same
   mesh with the same model: its features, symmetry plane and encoder activations are reused,
-  so a new `control` reruns only the bottleneck, the decoders, soft-NMS and the MST."""
+  so a new `control` reruns only the bottleneck, the decoders, soft-NMS and the MST.
+  `path`: the file the mesh came from, named in its input errors and warnings.  `welded`: the
+  mesh is as `load_mesh` returned it (checked and welded with the default settings), so the
+  features do not weld it again (`jaxskel.features.extract`)."""
   from jaxskel import features
 
   if cfg is None:
@@ -293,7 +301,7 @@ def predict(mesh: Mesh, *, model: LoadedModel, control: float | None = None,
     if reuse.symmetry_checked and cfg.use_symmetry:
       plane, checked = reuse.plane, True
   if volume is None:
-    volume = features.extract(mesh.vertices, mesh.faces,
+    volume = features.extract(mesh.vertices, mesh.faces, path=path, welded=welded,
                               cfg=features.FeatureConfig(resolution=model.grid))
     lap("features")
   if volume.resolution != model.grid:

@@ -127,7 +127,7 @@ def cmd_features(args) -> int:
   cfg = features.FeatureConfig(resolution=args.resolution)
   mesh = load_mesh(args.mesh, args)
   volume = warn_features(lambda: features.extract(mesh.vertices, mesh.faces, cfg=cfg,
-                                                  path=args.mesh))
+                                                  path=args.mesh, welded=True))
   features.save_volume(args.output, volume)
   print(plotting.summary(volume))
   print(f"wrote {args.output}")

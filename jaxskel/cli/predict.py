@@ -59,15 +59,11 @@ def _outputs(args) -> tuple[callable, callable]:
 
 
 def _predict(predict_lib, mesh, path: str, *, model, control):
-  """`inference.predict`, its feature warnings and its pathless input errors naming `path`
-  (the library's features name no file); its other warnings reach the command's collector."""
-  try:
-    return warn_features(lambda: predict_lib.predict(mesh, model=model, control=control),
-                         prefix=f"{path}: ", keep_others=True)
-  except InputError as e:
-    if e.path is None:
-      raise InputError(path, e.problem) from None
-    raise
+  """`inference.predict` on a mesh `load_mesh` read from `path` (welded once), its feature
+  warnings as lines; its other warnings reach the command's collector."""
+  return warn_features(lambda: predict_lib.predict(mesh, model=model, control=control,
+                                                   path=path, welded=True),
+                       keep_others=True)
 
 
 def cmd_predict(args) -> int:

@@ -21,6 +21,7 @@ def cmd_train(args) -> int:
   from jaxskel.io import atomic
 
   atomic.check_output_dir(args.workdir, what="workdir")
+  train.prepare_data(cfg, log=print)  # a config's build_procedural data, built once, here
   summary = train.fit(cfg, args.workdir, log=print)
   print(f"finished at step {summary['final_step']}; best validation loss "
         f"{summary['best_val_loss'] if summary['best_val_loss'] is not None else 'n/a'}; "
