@@ -363,16 +363,13 @@ def _visible_candidates(v: np.ndarray, f: np.ndarray, cand_d: np.ndarray, cand_q
   return visible
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-  out = np.empty_like(a)
-  out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-  out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-  out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-  return out
+def _cross3(a, b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """a × b of vectors given as their (x, y, z) component arrays."""
+  return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
-def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-  return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+def _dot3(a, b) -> np.ndarray:
+  return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
 class _SegmentTester:
@@ -387,7 +384,7 @@ class _SegmentTester:
   """
 
   _CHUNK = 16384  # segment pieces per batch
-  _OFFSETS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+  _TABLE_CELLS = 1 << 24  # grids up to this many cells get a lookup table (64 MiB)
 
   def __init__(self, v: np.ndarray, f: np.ndarray, diag: float):
     self.v = v
@@ -395,9 +392,13 @@ class _SegmentTester:
     tri = v[f] if len(f) else np.zeros((0, 3, 3))
     e1 = tri[:, 1] - tri[:, 0]
     e2 = tri[:, 2] - tri[:, 0]
-    ok = np.linalg.norm(_cross(e1, e2), axis=1) > 1e-12 * diag * diag
-    self.f, self.p0, self.e1, self.e2 = f[ok], tri[ok, 0], e1[ok], e2[ok]
-    self.scale = np.linalg.norm(self.e1, axis=1) * np.linalg.norm(self.e2, axis=1)
+    ok = np.linalg.norm(np.stack(_cross3(e1.T, e2.T), axis=1), axis=1) > 1e-12 * diag * diag
+    self.f = f[ok]
+    self.scale = np.linalg.norm(e1[ok], axis=1) * np.linalg.norm(e2[ok], axis=1)
+    # x, y and z apart (contiguous): the test gathers them for millions of (segment, triangle)
+    # pairs, and column gathers of N × 3 arrays cost several times more.
+    self.p0, self.e1, self.e2 = (tuple(np.ascontiguousarray(a[:, i]) for i in range(3))
+                                 for a in (tri[ok, 0], e1[ok], e2[ok]))
     tri = tri[ok]
     if len(tri) == 0:
       return
@@ -424,9 +425,22 @@ class _SegmentTester:
     self.tris = tri_of[order]
     self.cells, self.starts, self.counts = np.unique(cell[order], return_index=True,
                                                      return_counts=True)
+    # Each cell's position in `cells` (-1: no triangle), as a table when the grid is small
+    # enough (a lookup instead of a binary search for every cell of every segment piece).
+    self.slot = None
+    if self.dims.prod() <= self._TABLE_CELLS:
+      self.slot = np.full(int(self.dims.prod()), -1, np.int32)
+      self.slot[self.cells] = np.arange(len(self.cells))
 
   def _linear(self, c: np.ndarray) -> np.ndarray:
     return (c[:, 0] * self.dims[1] + c[:, 1]) * self.dims[2] + c[:, 2]
+
+  def _slots(self, cell: np.ndarray) -> np.ndarray:
+    """The position of each (linear) cell in `cells`, -1 where no triangle is listed."""
+    if self.slot is not None:
+      return self.slot[cell]
+    pos = np.minimum(np.searchsorted(self.cells, cell), len(self.cells) - 1)
+    return np.where(self.cells[pos] == cell, pos, -1)
 
   def blocked(self, vid: np.ndarray, target: np.ndarray, tol_abs: float) -> np.ndarray:
     out = np.zeros(len(vid), bool)
@@ -472,37 +486,50 @@ class _SegmentTester:
     b = origin[seg] + dvec[seg] * (t0[seg] + (k + 1) * step)[:, None]
     c0 = np.floor((np.minimum(a, b) - self.pad - self.origin) / self.h).astype(np.int64)
     c1 = np.floor((np.maximum(a, b) + self.pad - self.origin) / self.h).astype(np.int64)
-    cell = c0[:, None, :] + self._OFFSETS[None]                                # P × 8 × 3
-    inside = np.all((cell <= c1[:, None, :]) & (cell >= 0) & (cell < self.dims), axis=2)
-    ray = np.broadcast_to(seg[:, None], inside.shape)[inside]
-    cell = self._linear(cell[inside])
-    pos = np.minimum(np.searchsorted(self.cells, cell), len(self.cells) - 1)
-    listed = self.cells[pos] == cell
+    # The 2 × 2 × 2 cells from c0 on: along each axis c0 and c0 + 1, where within c1 and the grid.
+    c = c0[:, :, None] + np.arange(2)                                         # P × 3 × 2
+    ok = (c <= c1[:, :, None]) & (c >= 0) & (c < self.dims[:, None])
+    inside = ok[:, 0, :, None, None] & ok[:, 1, None, :, None] & ok[:, 2, None, None, :]
+    cell = ((c[:, 0, :, None, None] * self.dims[1] + c[:, 1, None, :, None]) * self.dims[2]
+            + c[:, 2, None, None, :])                                         # P × 2 × 2 × 2
+    ray = np.broadcast_to(seg[:, None, None, None], inside.shape)[inside]
+    pos = self._slots(cell[inside])
+    listed = pos >= 0
     key = np.unique(ray[listed] * len(self.cells) + pos[listed])  # each (segment, cell) once
     ray, pos = key // len(self.cells), key % len(self.cells)
     count = self.counts[pos]
     ray = np.repeat(ray, count)
     ids = self.tris[np.repeat(self.starts[pos] - (np.cumsum(count) - count), count)
                     + np.arange(len(ray))]
-    keep = live[ray] & ~np.any(self.f[ids] == vid[ray, None], axis=1)
-    ids, ray = ids[keep], ray[keep]
+    sel = np.flatnonzero(live[ray])
+    ids, ray = ids[sel], ray[sel]
     if len(ids) == 0:
       return np.zeros(len(vid), bool)
-    # Möller–Trumbore with the segment origin + t · dvec, t in (rel, 1 - rel).
-    d = dvec[ray]
-    e1, e2 = self.e1[ids], self.e2[ids]
-    pvec = _cross(d, e2)
-    det = _dot(e1, pvec)
+    # Möller–Trumbore with the segment origin + t · dvec, t in (rel, 1 - rel), in two stages:
+    # the u test leaves about a sixth of the pairs (27k faces), and the rest of the test runs
+    # on those only.  Each value is computed by the same operations in the same order as in
+    # one pass over all pairs, so the answers are the same bits.
+    d = tuple(dvec[:, i][ray] for i in range(3))
+    e1 = tuple(c[ids] for c in self.e1)
+    e2 = tuple(c[ids] for c in self.e2)
+    pvec = _cross3(d, e2)
+    det = _dot3(e1, pvec)
     ok = np.abs(det) > 1e-12 * length[ray] * self.scale[ids]  # not parallel to the plane
     inv = np.divide(1.0, det, out=np.zeros_like(det), where=ok)
-    s = origin[ray] - self.p0[ids]
-    u = _dot(s, pvec) * inv
-    qvec = _cross(s, e1)
-    w = _dot(d, qvec) * inv
-    t = _dot(e2, qvec) * inv
+    s = tuple(origin[:, i][ray] - self.p0[i][ids] for i in range(3))
+    u = _dot3(s, pvec) * inv
     eps = 1e-9
+    # u > 1 + 3 eps fails u + w <= 1 + eps for every w >= -eps (a margin of 1e-9 against
+    # rounding errors of 1e-16).
+    sel = np.flatnonzero(ok & (u >= -eps) & (u <= 1 + 3 * eps))
+    ids, ray, u, inv = ids[sel], ray[sel], u[sel], inv[sel]
+    s, e1, d, e2 = ([c[sel] for c in x] for x in (s, e1, d, e2))
+    qvec = _cross3(s, e1)
+    w = _dot3(d, qvec) * inv
+    t = _dot3(e2, qvec) * inv
     r = rel[ray]
-    hit = ok & (u >= -eps) & (w >= -eps) & (u + w <= 1 + eps) & (t > r) & (t < 1 - r)
+    hit = ((w >= -eps) & (u + w <= 1 + eps) & (t > r) & (t < 1 - r)
+           & ~np.any(self.f[ids] == vid[ray, None], axis=1))
     return np.bincount(ray[hit], minlength=len(vid)) > 0
 
 

@@ -207,6 +207,11 @@ def test_segment_visibility_matches_trimesh_ray_casting():
   want = np.bincount(ray[real], minlength=len(vid)) > 0
   assert 50 < want.sum() < 550
   np.testing.assert_array_equal(got, want)
+  # A grid too large for the cell lookup table finds the cells by binary search: same answers.
+  search = _SegmentTester(v, f, 1.0)
+  assert search.slot is not None
+  search.slot = None
+  np.testing.assert_array_equal(search.blocked(vid, target, tol), want)
 
 
 def test_heat_is_a_partition_of_unity_before_pruning():
