@@ -11,18 +11,21 @@ The public API, for scripts and notebooks (``import jaxskel as jsk``)::
     jsk.plot_cross_sections(pred.volume, axis="z", out_path="channels.png")
     row = jsk.evaluate(pred.skeleton, reference, mesh)     # the paper's metrics, in %
 
-The heavy modules (jax, the network, matplotlib) load on first use of a name that needs them,
-so ``import jaxskel`` stays fast.
+Every module (numpy and the I/O too, jax, the network, matplotlib) loads on first use of a name
+that needs it, so ``import jaxskel`` stays fast: the ``jaxskel`` command imports this package
+before it re-executes itself with the tuned malloc (`jaxskel.runtime`), and everything imported
+before that would be imported twice.
 """
 
 __version__ = "0.1.0"
 
 from jaxskel.errors import InputError, JaxskelError
-from jaxskel.io import (LoadConfig, Mesh, Rig, Skeleton, Transform, load_mesh, normalize,
-                        import_rig, read_rig_info, save_mesh, write_rig_info)
 
 # name → (module, attribute): resolved lazily by __getattr__ (PEP 562).
 _LAZY = {
+    **{name: ("jaxskel.io", name) for name in (
+        "LoadConfig", "Mesh", "Rig", "Skeleton", "Transform", "load_mesh", "normalize",
+        "import_rig", "read_rig_info", "save_mesh", "write_rig_info")},
     "FeatureConfig": ("jaxskel.features", "FeatureConfig"),
     "FeatureVolume": ("jaxskel.features", "FeatureVolume"),
     "extract_features": ("jaxskel.features", "extract"),
@@ -57,9 +60,7 @@ _LAZY = {
     "procedural_character": ("jaxskel.data.procedural", "generate"),
 }
 
-__all__ = ["InputError", "JaxskelError", "LoadConfig", "Mesh", "Rig", "Skeleton", "Transform",
-           "load_mesh", "normalize", "import_rig", "read_rig_info", "save_mesh",
-           "write_rig_info", *_LAZY]
+__all__ = ["InputError", "JaxskelError", *_LAZY]
 
 
 def __getattr__(name):

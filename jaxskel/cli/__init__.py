@@ -19,7 +19,6 @@ from typing import Sequence
 
 import jaxskel
 from jaxskel import runtime
-from jaxskel.cli import data, evaluate, mesh, predict, train
 from jaxskel.cli.common import EXIT_USAGE, Parser, fail  # noqa: F401  (EXIT_USAGE: public)
 from jaxskel.errors import JaxskelError
 
@@ -32,6 +31,10 @@ _NO_JAX = ("info", "convert", "bind")
 
 
 def build_parser() -> argparse.ArgumentParser:
+  # The command groups (and numpy, which they import) load here, after `main` re-executed the
+  # process with the tuned malloc, not twice.
+  from jaxskel.cli import data, evaluate, mesh, predict, train
+
   parser = Parser(prog="jaxskel", description=(
       "Predict and handle animation skeletons for 3D character meshes. "
       "Errors print one line and exit with code 2."))

@@ -8,8 +8,6 @@ import argparse
 import os
 import sys
 
-import numpy as np
-
 from jaxskel.errors import InputError, JaxskelError
 
 EXIT_USAGE = 2
@@ -67,6 +65,8 @@ def load_cfg(args):
 def load_mesh(path: str, args):
   """`jaxskel.io.meshes.load_mesh` with the command's limits, refusing coordinates whose span
   overflows (1e308 and -1e308 in one mesh) as one line instead of numpy warnings."""
+  import numpy as np
+
   from jaxskel.io import meshes
 
   with np.errstate(over="ignore", invalid="ignore"):
