@@ -120,6 +120,17 @@ def test_predict_without_a_model_is_one_line_and_writes_nothing(tmp_path, monkey
   assert captured.out == "" and list(tmp_path.iterdir()) == []
 
 
+def test_predict_program_ends_without_finalisation_but_says_everything(tmp_path):
+  # `jaxskel predict` as a program skips Python's finalisation (cli._end_now): its stdout
+  # line (piped, so block-buffered), its exit code and its output file are all there.
+  out = tmp_path / "h.json"
+  proc = run("predict", EXAMPLES / "humanoid.obj", "-o", out, "--timings")
+  assert proc.returncode == 0, proc.stderr
+  assert proc.stdout.strip().endswith(f"-> {out}") and "joints" in proc.stdout
+  assert "timings: " in proc.stderr and "Traceback" not in proc.stderr
+  assert json.loads(out.read_text())["format"] == "jaxskel-skeleton/1"
+
+
 def test_help_lists_every_command_in_order():
   names = [a for a in cli.build_parser()._subparsers._group_actions[0].choices]
   assert tuple(names) == cli.COMMANDS

@@ -29,6 +29,13 @@ COMMANDS = ("info", "convert", "bind", "features", "show", "predict", "data", "e
 # Commands that never start jax (no CPU or compilation-cache settings needed).
 _NO_JAX = ("info", "convert", "bind")
 
+# Commands the `jaxskel` program runs without Python's cyclic garbage collector and after which
+# it ends without Python's finalisation (`_end_now`): a short process whose objects (jax's
+# modules, traced programs) mostly live to its end, where the collector's full passes took 0.8
+# of 10 s under load (758 young, 68 middle and 6 full collections per `jaxskel predict`).
+# Reference counting still frees every array; `predict` collects between meshes.
+_END_NOW = ("predict",)
+
 
 def build_parser() -> argparse.ArgumentParser:
   # The command groups (and numpy, which they import) load here, after `main` re-executed the
@@ -160,9 +167,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command not in _NO_JAX:
       runtime.configure_cpu()  # before jax starts its CPU client
       runtime.enable_compilation_cache()
+    if argv is None and args.command in _END_NOW:
+      import gc
+
+      gc.disable()
     with caught, atomic.protected_inputs(_input_files(args)):
       rc = int(args.run(args) or 0)
     caught.print(_where(args))
+    if argv is None and args.command in _END_NOW:
+      _end_now(rc)
     return rc
   except SystemExit as e:
     return int(e.code or 0) if not isinstance(e.code, str) else fail(e.code)
@@ -183,6 +196,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"jaxskel: internal error: {type(e).__name__}: {first} "
           "(set JAXSKEL_DEBUG=1 for the traceback; please report it)", file=sys.stderr)
     return 1
+
+
+def _end_now(rc: int) -> None:
+  """Ends the process with `rc` once its outputs are written: the atexit handlers run and the
+  streams are flushed, but Python's finalisation (freeing every module, XLA's and LLVM's C++
+  destructors) is skipped: 0.7-1.0 s after `jaxskel predict` had written its GLB (2-core CPU,
+  BUILD_NOTES.md "Predict in 3 s").  Only the program itself (never a `main([...])` call from
+  Python) and only after commands whose every file is written and closed by then."""
+  import atexit
+
+  atexit._run_exitfuncs()
+  for stream in (sys.stdout, sys.stderr):
+    try:
+      stream.flush()
+    except (OSError, ValueError):  # a closed or broken pipe: nothing more can be said
+      pass
+  os._exit(rc)
 
 
 def entry() -> None:

@@ -5,6 +5,7 @@ computes the features) and `jaxskel.rigging.save_skeleton`."""
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import sys
 import time
@@ -112,6 +113,8 @@ def cmd_predict(args) -> int:
     if bar:
       bar.update(extra=os.path.basename(path))
     print(line)
+    if many and not gc.isenabled():  # the program runs without the collector (cli._END_NOW)
+      gc.collect()
   if bar:
     bar.close()
   return 0
