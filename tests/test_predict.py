@@ -49,6 +49,35 @@ def test_export_round_trip(exported):
   assert card["trained_on"].startswith("nothing")
 
 
+def _same_tree(a, b) -> None:
+  assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+  for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+    assert type(x) is type(y) and x.dtype == y.dtype and x.shape == y.shape
+    assert x.tobytes() == y.tobytes()
+
+
+@pytest.mark.parametrize("which", ["exported", "shipped"])
+def test_parameters_read_without_orbax_are_orbax_s_bit_for_bit(exported, which, tmp_path):
+  import orbax.checkpoint as ocp
+
+  from jaxskel import checkpoint
+
+  path = exported[1] if which == "exported" else predict.default_model_path()
+  if path is None:
+    pytest.skip("no shipped model in this installation")
+  params = os.path.abspath(os.path.join(path, "params"))
+  fast = checkpoint._read_saved_arrays(params)
+  assert fast is not None
+  with ocp.StandardCheckpointer() as c:
+    _same_tree(fast, c.restore(params))
+  _same_tree(fast, checkpoint.load_params(params))
+  # A key orbax's dotted paths cannot tell apart is left to orbax.
+  odd = tmp_path / "odd"
+  checkpoint.save_params(odd, {"a.b": np.arange(3.0, dtype=np.float32)})
+  assert checkpoint._read_saved_arrays(str(odd)) is None
+  np.testing.assert_array_equal(checkpoint.load_params(odd)["a.b"], np.arange(3.0))
+
+
 def test_encoder_cache_matches_the_full_forward(exported, humanoid):
   """encode + apply(encoded=) equals apply on the volume, for two granularities."""
   m, _ = exported
