@@ -202,8 +202,8 @@ def _end_now(rc: int) -> None:
   """Ends the process with `rc` once its outputs are written: the atexit handlers run and the
   streams are flushed, but Python's finalisation (freeing every module, XLA's and LLVM's C++
   destructors) is skipped: 0.7-1.0 s after `jaxskel predict` had written its GLB (2-core CPU,
-  BUILD_NOTES.md "Predict in 3 s").  Only the program itself (never a `main([...])` call from
-  Python) and only after commands whose every file is written and closed by then."""
+  under load).  Only the program itself (never a `main([...])` call from Python) and only after
+  commands whose every file is written and closed by then."""
   import atexit
 
   atexit._run_exitfuncs()
