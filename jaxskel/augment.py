@@ -177,28 +177,54 @@ def winding_numbers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
                     chunk: int = 256) -> np.ndarray:
   """Generalised winding number of each point (Jacobson et al. 2013; the solid angle of each
   triangle by van Oosterom–Strackee, summed over the mesh, over 4π).  Exact, O(points × faces),
-  jit-compiled so that no (points × faces) temporaries are materialised."""
-  tri = jnp.asarray(vertices[faces], jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+  jit-compiled so that no (points × faces × 3) temporaries are materialised.
+
+  The triangles go in as nine rows of coordinates, `_FACE_BLOCK` faces at a time, so each
+  chunk of points against a block is one fused elementwise loop over (chunk, block) and one
+  sum (the (faces, 3, 3) layout's length-3 reductions made it ~5× slower, and the penetration
+  test was the largest share of a dataset build); a fixed block (the last one masked) means
+  one compiled program for every mesh instead of one per face count (~0.4 s each).  The
+  blocks' sums add up in float64."""
+  dtype = np.float64 if jax.config.jax_enable_x64 else np.float32
+  tri = np.asarray(vertices)[np.asarray(faces)]
+  f = len(tri)
+  rows = np.zeros((3, 3, max(-(-f // _FACE_BLOCK), 1) * _FACE_BLOCK), dtype)
+  rows[:, :, :f] = tri.transpose(1, 2, 0)
   pts = np.asarray(points, np.float64)
   n = len(pts)
   padded = np.zeros((-(-n // chunk) * chunk, 3))
   padded[:n] = pts
-  out = _winding_chunks(jnp.asarray(padded.reshape(-1, chunk, 3), tri.dtype), tri)
-  return np.asarray(out).reshape(-1)[:n].astype(np.float64)
+  chunks = jnp.asarray(padded.reshape(-1, chunk, 3), dtype)
+  parts = [_winding_chunks(chunks, jnp.asarray(rows[:, :, s:s + _FACE_BLOCK]),
+                           jnp.int32(min(f - s, _FACE_BLOCK)))
+           for s in range(0, rows.shape[-1], _FACE_BLOCK)]
+  total = np.sum([np.asarray(p, np.float64) for p in parts], axis=0)
+  return total.reshape(-1)[:n] / (2 * np.pi)
+
+
+_FACE_BLOCK = 4096
 
 
 @jax.jit
-def _winding_chunks(chunks, tri):
+def _winding_chunks(chunks, rows, count):
+  """Σ atan2(det, den), half the solid angle, of the first `count` triangles of `rows`
+  (vertex, coordinate, face) at each point of `chunks` (chunk count, chunk, 3)."""
+  valid = jnp.arange(rows.shape[-1]) < count
 
   def one(p):
-    a, b, c = tri[:, 0] - p, tri[:, 1] - p, tri[:, 2] - p
-    la, lb, lc = (jnp.linalg.norm(x, axis=-1) for x in (a, b, c))
-    det = jnp.sum(a * jnp.cross(b, c), -1)
-    den = (la * lb * lc + jnp.sum(a * b, -1) * lc + jnp.sum(b * c, -1) * la +
-           jnp.sum(c * a, -1) * lb)
-    return jnp.sum(jnp.arctan2(det, den)) / (2 * jnp.pi)
+    px, py, pz = p[:, 0:1], p[:, 1:2], p[:, 2:3]
+    ax, ay, az = rows[0, 0] - px, rows[0, 1] - py, rows[0, 2] - pz
+    bx, by, bz = rows[1, 0] - px, rows[1, 1] - py, rows[1, 2] - pz
+    cx, cy, cz = rows[2, 0] - px, rows[2, 1] - py, rows[2, 2] - pz
+    la = jnp.sqrt(ax * ax + ay * ay + az * az)
+    lb = jnp.sqrt(bx * bx + by * by + bz * bz)
+    lc = jnp.sqrt(cx * cx + cy * cy + cz * cz)
+    det = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
+    den = (la * lb * lc + (ax * bx + ay * by + az * bz) * lc
+           + (bx * cx + by * cy + bz * cz) * la + (cx * ax + cy * ay + cz * az) * lb)
+    return jnp.sum(jnp.where(valid, jnp.arctan2(det, den), 0), axis=1)
 
-  return jax.lax.map(jax.vmap(one), chunks)
+  return jax.lax.map(one, chunks)
 
 
 def self_penetration(mesh: Mesh, rng: np.random.Generator, *, samples: int = 2000,

@@ -98,6 +98,31 @@ def test_winding_numbers_and_penetration():
   assert frac == pytest.approx(0.25, abs=0.06)
 
 
+def _winding_reference(points, v, f):
+  """Van Oosterom–Strackee in float64 numpy, one point at a time."""
+  out = []
+  for p in points:
+    a, b, c = (v[f[:, k]] - p for k in range(3))
+    la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
+    det = np.einsum("ij,ij->i", a, np.cross(b, c))
+    den = (la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", b, c) * la
+           + np.einsum("ij,ij->i", c, a) * lb)
+    out.append(np.arctan2(det, den).sum() / (2 * np.pi))
+  return np.asarray(out)
+
+
+@pytest.mark.parametrize("subdivisions", [1, 4])  # 160 faces; 10,240: 3 blocks, 1 partial
+def test_winding_numbers_blocks_against_reference(subdivisions):
+  sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
+  v = np.concatenate([sphere.vertices, sphere.vertices * 0.5 + [0.3, 0, 0]])
+  f = np.concatenate([sphere.faces, sphere.faces + len(sphere.vertices)])  # nested: 2 inside
+  pts = np.random.default_rng(0).uniform(-1.3, 1.3, size=(200, 3))
+  got = augment.winding_numbers(pts, v, f)
+  np.testing.assert_allclose(got, _winding_reference(pts, v, f), atol=2e-5)
+  assert got.shape == (200,) and got.dtype == np.float64
+  assert np.all(np.isin(np.rint(got), [0, 1, 2]))
+
+
 def test_bending_into_itself_is_rejected_and_variants_are_deterministic():
   mesh, rig = chain_rig()
   rots = np.broadcast_to(np.eye(3), (3, 3, 3)).copy()

@@ -184,6 +184,25 @@ def test_deterministic_and_byte_identical(tmp_path):
       assert x.read_bytes() == y.read_bytes(), x.name
 
 
+def test_unique_rows_is_numpys_row_unique():
+  from jaxskel.data.procedural.remesh import _unique_rows
+
+  rng = np.random.default_rng(0)
+  for dtype in (np.int64, np.int32, np.uint32):
+    for cols in (2, 3):
+      a = rng.integers(0, 40, size=(3000, cols)).astype(dtype)
+      for inverse in (False, True):
+        for counts in (False, True):
+          got = _unique_rows(a, return_inverse=inverse, return_counts=counts)
+          want = np.unique(a, axis=0, return_inverse=inverse, return_counts=counts)
+          got, want = (x if isinstance(x, tuple) else (x,) for x in (got, want))
+          assert len(got) == len(want)
+          for g, w in zip(got, want):
+            assert g.dtype == w.dtype and np.array_equal(g.reshape(-1), w.reshape(-1))
+  big = np.array([[2 ** 40, 1], [0, 2 ** 40], [2 ** 40, 1]], np.int64)  # keys would overflow
+  assert np.array_equal(_unique_rows(big), np.unique(big, axis=0))
+
+
 def test_different_seeds_differ(sample):
   for c in P.CATEGORIES:
     a, b = sample[(c, 0)], sample[(c, 1)]

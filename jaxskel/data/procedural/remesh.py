@@ -15,11 +15,29 @@ from jaxskel.data.procedural.parts import _Parts, _frame, _signed_volume, _unit
 # ======================================================================== mesh utilities
 
 
+def _unique_rows(a: np.ndarray, *, return_inverse: bool = False, return_counts: bool = False):
+  """``np.unique(a, axis=0, ...)`` for rows of non-negative integers (vertex indices): the same
+  sorted rows, inverse and counts, through one integer key per row (lexicographic row order is
+  the keys' order).  numpy sorts rows as a structured view, about 10× slower: this was a
+  sixth of generating a character.  Falls back to numpy when a key could overflow."""
+  a = np.asarray(a)
+  m = int(a.max()) + 1 if a.size else 0
+  if a.ndim != 2 or a.dtype.kind not in "iu" or not a.size or a.min() < 0 or (
+      m ** a.shape[1] >= 2 ** 62):
+    return np.unique(a, axis=0, return_inverse=return_inverse, return_counts=return_counts)
+  key = a[:, 0].astype(np.int64)
+  for c in range(1, a.shape[1]):
+    key = key * m + a[:, c].astype(np.int64)
+  _, first, *rest = np.unique(key, return_index=True, return_inverse=return_inverse,
+                              return_counts=return_counts)
+  return (a[first], *rest) if rest else a[first]
+
+
 def _edges_unique(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   """Unique undirected edges (E, 2) and, per face, the index of edge k = (v_k, v_k+1)."""
   e = np.stack([faces, np.roll(faces, -1, axis=1)], -1).reshape(-1, 2)
   e = np.sort(e, 1)
-  uniq, inv = np.unique(e, axis=0, return_inverse=True)
+  uniq, inv = _unique_rows(e, return_inverse=True)
   return uniq, inv.reshape(-1, 3)
 
 
@@ -51,7 +69,7 @@ def _clean(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   f = f[ok & (area > 1e-14)]
   # quadric decimation occasionally leaves a pair of coincident faces (a zero-volume fin);
   # dropping both keeps the surface closed
-  _, inv, cnt = np.unique(np.sort(f, 1), axis=0, return_inverse=True, return_counts=True)
+  _, inv, cnt = _unique_rows(np.sort(f, 1), return_inverse=True, return_counts=True)
   inv = inv.reshape(-1)
   if (cnt > 1).any():
     first = np.zeros(len(cnt), bool)
@@ -165,8 +183,8 @@ def _flip_edges(v: np.ndarray, f: np.ndarray, passes: int = 6,
     # the new edge c-d must not exist already
     ce = np.flatnonzero(cand)
     key_new = np.sort(np.stack([c[ce], d[ce]], 1), 1)
-    exist = {(int(p), int(q)) for p, q in edges}
-    fresh = np.array([(int(p), int(q)) not in exist for p, q in key_new], bool)
+    m = len(v)
+    fresh = ~np.isin(key_new[:, 0] * m + key_new[:, 1], edges[:, 0] * m + edges[:, 1])
     ce = ce[fresh]
     if not len(ce):
       break
@@ -233,7 +251,7 @@ def _implicit_surface(parts: _Parts, h: float) -> tuple[np.ndarray, np.ndarray]:
 def _open_edges(f: np.ndarray) -> int:
   """Number of edges not shared by exactly two faces."""
   e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1)
-  _, cnt = np.unique(e, axis=0, return_counts=True)
+  _, cnt = _unique_rows(e, return_counts=True)
   return int((cnt != 2).sum())
 
 
@@ -246,7 +264,7 @@ def _split_pinches(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray
   closed and edge-manifold again (the sheets touching, no longer sharing edges)."""
   d = np.stack([f, np.roll(f, -1, axis=1)], -1).reshape(-1, 2)
   key = np.sort(d, 1)
-  uniq, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+  uniq, inv, cnt = _unique_rows(key, return_inverse=True, return_counts=True)
   inv = inv.reshape(-1)
   bad = np.flatnonzero((cnt > 2) & (cnt % 2 == 0))
   if len(bad) == 0:
