@@ -3,6 +3,7 @@
     python benchmarks/profile_hourglass.py                    # 88³, 4 modules, forward
     python benchmarks/profile_hourglass.py --train --top 40   # forward + backward
     python benchmarks/profile_hourglass.py --resolution 48 --impl xla
+    python benchmarks/profile_hourglass.py --resolution 48 --modules 1 --batch 4 --train
 
 Runs the paper's network (random weights, `model.shapes`) a few times, then once under
 `jax.profiler` with a Perfetto trace, and prints (1) the wall times, (2) the trace's op time per
@@ -26,10 +27,10 @@ import time
 from pathlib import Path
 
 
-def random_network(cfg, seed: int = 0):
+def random_network(cfg, seed: int = 0, batch: int = 1):
   """(params, state, volume, control, target) for `cfg` drawn with NumPy from the shapes (no
   initialiser compiled): weights N(0, 0.1²), batch statistics U(0.5, 1.5), a N(0, 1) volume of
-  batch 1, control 0.3 and a 10 %-dense binary target."""
+  `batch` examples, control 0.3 and a 10 %-dense binary target."""
   import jax
   import jax.numpy as jnp
   import numpy as np
@@ -42,9 +43,9 @@ def random_network(cfg, seed: int = 0):
                         p_shape)
   state = jax.tree.map(lambda l: jnp.asarray(rng.uniform(0.5, 1.5, size=l.shape), jnp.float32),
                        s_shape)
-  vol = jnp.asarray(rng.normal(size=(1, n, n, n, cfg.in_channels)), jnp.float32)
-  ctl = jnp.array([0.3], jnp.float32)
-  target = jnp.asarray(rng.uniform(size=(1, n, n, n)) > 0.9, jnp.float32)
+  vol = jnp.asarray(rng.normal(size=(batch, n, n, n, cfg.in_channels)), jnp.float32)
+  ctl = jnp.full((batch,), 0.3, jnp.float32)
+  target = jnp.asarray(rng.uniform(size=(batch, n, n, n)) > 0.9, jnp.float32)
   return params, state, vol, ctl, target
 
 
@@ -52,6 +53,7 @@ def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   p.add_argument("--resolution", type=int, default=88)
   p.add_argument("--modules", type=int, default=4)
+  p.add_argument("--batch", type=int, default=1, help="examples per call (the cpu preset: 4)")
   p.add_argument("--impl", default="auto",
                  help="conv formulation (jaxskel's or benchmarks/conv3d_variants.py's)")
   p.add_argument("--train", action="store_true", help="profile forward + backward (training)")
@@ -68,7 +70,7 @@ def main(argv=None):
   import conv3d_variants
   cfg = model.ModelConfig(grid=args.resolution, num_modules=args.modules,
                           conv_impl=conv3d_variants.use(args.impl))
-  params, state, vol, ctl, target = random_network(cfg)
+  params, state, vol, ctl, target = random_network(cfg, batch=args.batch)
   if args.train:
 
     def loss(p, s, v):

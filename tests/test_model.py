@@ -76,6 +76,35 @@ def test_conv_formulations_on_a_box_grid(impl, k, rng):
                                atol=1e-4 * float(np.max(np.abs(np.asarray(a)))))
 
 
+@pytest.mark.parametrize("k", [2, 3, 5])
+def test_flat_weight_gradient_patches_are_bitwise_the_shifted_ones(k, rng, monkeypatch):
+  """wide_out's weight gradient from windows of the flattened rows (zero_tail) is bitwise the
+  one from 2D-shifted copies; without zero_tail a gradient that is not zero in the last
+  columns still gets the exact weight gradient (against lax's own)."""
+  from jaxskel.ops import conv3d as ops
+  x = jnp.asarray(rng.normal(size=(2, 5, 6, 7, 4)), jnp.float32)
+  w = jnp.asarray(rng.normal(size=(k, k, k, 4, 3)), jnp.float32)
+  grad = jax.jit(jax.grad(lambda x, w: jnp.sum(jnp.sin(model.conv3d(x, w, impl="wide_out"))),
+                          argnums=(0, 1)))
+  flat = grad(x, w)
+  plain = ops.conv2d_mmgrad
+  monkeypatch.setattr(ops, "conv2d_mmgrad",
+                      lambda x, w, pads, pet=None, zero_tail=False: plain(x, w, pads, pet, False))
+  shifted = jax.jit(jax.grad(lambda x, w: jnp.sum(jnp.sin(model.conv3d(x, w, impl="wide_out"))),
+                             argnums=(0, 1)))(x, w)
+  for a, b in zip(flat, shifted):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  x2 = jnp.asarray(rng.normal(size=(2, 6, 9, 4)), jnp.float32)
+  w2 = jnp.asarray(rng.normal(size=(k, k, 4, 3)), jnp.float32)
+  pads = (((k - 1) // 2, k // 2), (0, k - 1))
+  conv = lambda f: lambda w: jnp.sum(jnp.sin(f(w)))
+  lax_w = jax.grad(conv(lambda w: jax.lax.conv_general_dilated(
+      x2, w, (1, 1), pads, dimension_numbers=("NHWC", "HWIO", "NHWC"))))(w2)
+  got = jax.grad(conv(lambda w: plain(x2, w, pads)))(w2)
+  np.testing.assert_allclose(np.asarray(got), np.asarray(lax_w), rtol=1e-4,
+                             atol=1e-4 * float(np.max(np.abs(np.asarray(lax_w)))))
+
+
 def test_bfloat16_conv_accumulates_in_float32(rng):
   x = jnp.asarray(rng.normal(size=(1, 8, 8, 8, 8)), jnp.float32)
   w = jnp.asarray(rng.normal(size=(3, 3, 3, 8, 8)) * 0.1, jnp.float32)

@@ -140,8 +140,10 @@ def wide_out_conv3d(x: Array, kernel: Array, pads, preferred_element_type=None, 
   cin = cin_p
   yp, zp = ny + py0 + py1, nz + pz0 + pz1
   w = jnp.transpose(kernel, (0, 2, 3, 1, 4)).reshape(kx, kz, cin, ky * cout_p)
+  # The last kz - 1 columns of the wide image are seams (z >= Z) when the z padding is kz - 1:
+  # never read below, their gradient is zero (conv2d_mmgrad's zero_tail).
   y = conv2d_mmgrad(x.reshape(b, nx, yp * zp, cin), w, (tuple(pads[0]), (0, kz - 1)),
-                    preferred_element_type)
+                    preferred_element_type, pz0 + pz1 >= kz - 1)
   y = y.reshape(b, nx, yp, zp, ky, cout_p)
   out = y[:, :, 0: ny, :nz, 0, :cout]
   for i in range(1, ky):
@@ -149,8 +151,8 @@ def wide_out_conv3d(x: Array, kernel: Array, pads, preferred_element_type=None, 
   return out
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def conv2d_mmgrad(x, w, pads, preferred_element_type=None):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def conv2d_mmgrad(x, w, pads, preferred_element_type=None, zero_tail=False):
   """Stride-1 2D convolution (NHWC, HWIO) whose weight gradient is a batched matrix multiply.
 
   The forward pass and the input gradient are XLA's own convolutions.  XLA's CPU weight gradient
@@ -158,6 +160,11 @@ def conv2d_mmgrad(x, w, pads, preferred_element_type=None):
   was 2–2.5× slower than this: gather the ky·kz shifted copies of x on the channel axis and
   contract them with the output gradient as a dot batched over the leading (x-slice) axis, then
   sum the per-slice (ky·kz·Cin, Cout) products.
+
+  zero_tail: the caller guarantees that the output gradient is zero in the last kz - 1 columns
+  of every row (wide_out's seam columns, which its shifted sum never reads) and that the columns
+  are padded (0, kz - 1); the shifted copies are then windows of the flattened rows
+  (`_flat_patches`), the same products in the same order, written faster.
   """
   return _conv2d(x, w, pads, preferred_element_type)
 
@@ -168,22 +175,45 @@ def _conv2d(x, w, pads, preferred_element_type):
                                       preferred_element_type=preferred_element_type)
 
 
-def _conv2d_mmgrad_fwd(x, w, pads, preferred_element_type):
+def _conv2d_mmgrad_fwd(x, w, pads, preferred_element_type, zero_tail):
   return _conv2d(x, w, pads, preferred_element_type), (x, w)
 
 
-def _conv2d_mmgrad_bwd(pads, preferred_element_type, res, g):
+def _conv2d_mmgrad_bwd(pads, preferred_element_type, zero_tail, res, g):
   x, w = res
   _, vjp_x = jax.vjp(lambda v: _conv2d(v, w, pads, preferred_element_type), x)
   (dx,) = vjp_x(g)
   ky, kz, cin, cout = w.shape
   n, ny, nz, _ = x.shape
-  xp = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
-  patches = jnp.concatenate([xp[:, j: j + ny, k: k + nz] for j in range(ky) for k in range(kz)],
-                            axis=-1).reshape(n, ny * nz, ky * kz * cin)
-  dw = jnp.einsum("bvk,bvo->bko", patches, g.astype(x.dtype).reshape(n, ny * nz, cout),
+  g = g.astype(x.dtype)
+  if zero_tail and tuple(pads[1]) == (0, kz - 1):
+    patches = _flat_patches(x, g.shape[1], ky, kz, pads[0])
+  else:
+    xp = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
+    patches = jnp.concatenate(
+        [xp[:, j: j + g.shape[1], k: k + g.shape[2]] for j in range(ky) for k in range(kz)],
+        axis=-1)
+  patches = patches.reshape(n, -1, ky * kz * cin)
+  dw = jnp.einsum("bvk,bvo->bko", patches, g.reshape(n, -1, cout),
                   preferred_element_type=jnp.float32).sum(0)
   return dx.astype(x.dtype), dw.reshape(ky, kz, cin, cout).astype(w.dtype)
+
+
+def _flat_patches(x, rows: int, ky: int, kz: int, row_pads) -> Array:
+  """The ky·kz shifted copies of x (N, H, W, C) along channels, for a convolution whose columns
+  are padded (0, kz - 1): with the rows padded and flattened, tap (j, k) is the contiguous
+  window at offset j·W + k, so each copy is one slice of a flat array (XLA writes the
+  concatenation of 2D-shifted copies at 0.7-2 GB/s; with these the 8-channel weight gradient
+  of the 48³ batch-4 step ran 1.26-1.36x faster).  Returns (N, rows·W, ky·kz·C).  At the last
+  kz - 1 columns of a row a tap reads the next row's first ones instead of the padding's
+  zeros, so the output gradient must be zero there (`conv2d_mmgrad`'s zero_tail); for a finite
+  x the weight gradient is then bitwise that of the 2D-shifted copies."""
+  n, _, nw, c = x.shape
+  xf = jnp.pad(x, ((0, 0), row_pads, (0, 0), (0, 0))).reshape(n, -1, c)
+  xf = jnp.pad(xf, ((0, 0), (0, kz - 1), (0, 0)))
+  length = rows * nw
+  return jnp.concatenate([xf[:, j * nw + k: j * nw + k + length]
+                          for j in range(ky) for k in range(kz)], axis=-1)
 
 
 conv2d_mmgrad.defvjp(_conv2d_mmgrad_fwd, _conv2d_mmgrad_bwd)
