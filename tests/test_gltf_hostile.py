@@ -462,17 +462,20 @@ def test_long_joint_chain_is_linear(tmp_path, capsys):
   t_big, rig, _ = _timed_import(_chain_file(tmp_path, big), False)
   assert rig.skeleton.num_joints == big
   assert rig.skeleton.parents[1:].tolist() == list(range(big - 1))
-  assert t_big < 6.0 and t_big < 15 * t_small + 0.5, (t_small, t_big)
+  # Linear, not quadratic: 5x the joints in at most 15x the time (a quadratic pass takes 25x).
+  # Ratios, not seconds: a loaded machine slows both imports alike.
+  linear = 15 * t_small + 0.5
+  assert t_big < linear, (t_small, t_big)
   same = _chain_file(tmp_path / "same", big, chain_names=["bone"] * big) if (
       tmp_path / "same").mkdir() is None else None
   t_same, rig, _ = _timed_import(same, False)
-  assert len(set(rig.skeleton.names)) == big and t_same < 6.0
+  assert len(set(rig.skeleton.names)) == big and t_same < linear, (t_small, t_same)
   names = ["hips"] + [f"IK_{k}" for k in range(1, big)]
   (tmp_path / "ik").mkdir()
   t_ik, rig, report = _timed_import(_chain_file(tmp_path / "ik", big, chain_names=names), True)
   # (the triangle's second vertex is weighted to the first IK bone, which stays)
   assert rig.skeleton.names == ("hips", "IK_1") and len(report["dropped"]) == big - 2
-  assert t_ik < 6.0
+  assert t_ik < linear, (t_small, t_ik)
   out = tmp_path / "chain_rig.txt"
   assert cli.main(["convert", str(tmp_path / f"chain{big}.glb"), "--rig-out", str(out)]) == 0
   assert len(out.read_text().splitlines()) == 2 * big + 3  # joints, root, hier, 3 skin lines
