@@ -19,7 +19,8 @@ from typing import Sequence
 
 import jaxskel
 from jaxskel import runtime
-from jaxskel.cli.common import EXIT_USAGE, Parser, fail  # noqa: F401  (EXIT_USAGE: public)
+from jaxskel.cli.common import (EXIT_USAGE, Parser, fail,  # noqa: F401  (EXIT_USAGE: public)
+                                warning_text)
 from jaxskel.errors import JaxskelError
 
 # The commands in the order `jaxskel --help` lists them.
@@ -117,11 +118,7 @@ class _Warnings:
     return self
 
   def _show(self, message, category, filename, lineno, file=None, line=None):
-    text = " ".join(str(message).split())
-    if issubclass(category, RuntimeWarning) and "encountered" in text:
-      text = f"numerical problem: {text} (extreme or degenerate input values)"
-    elif not (category.__module__ or "").startswith("jaxskel"):
-      text = f"{category.__name__}: {text}"
+    text = warning_text(message, category)
     key = (category.__name__, text)
     self.seen[key] = self.seen.get(key, 0) + 1
 

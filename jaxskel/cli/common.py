@@ -77,6 +77,17 @@ def load_mesh(path: str, args):
   return mesh
 
 
+def warning_text(message, category) -> str:
+  """A warning as the one line the command prints: whitespace folded, numpy's "encountered"
+  warnings said as a numerical problem, foreign categories named."""
+  text = " ".join(str(message).split())
+  if issubclass(category, RuntimeWarning) and "encountered" in text:
+    return f"numerical problem: {text} (extreme or degenerate input values)"
+  if not (category.__module__ or "").startswith("jaxskel"):
+    return f"{category.__name__}: {text}"
+  return text
+
+
 def warn_as_lines(fn, category, prefix: str = "", *, keep_others: bool = False):
   """Runs fn() turning warnings of `category` into 'jaxskel: warning: PREFIXmessage' lines,
   printed when fn() returns.  Other warnings are dropped, or with `keep_others` passed on as

@@ -20,7 +20,8 @@ import time
 
 import numpy as np
 
-from jaxskel.cli.common import check_out, distinct_outputs, load_mesh, warn_features, working_on
+from jaxskel.cli.common import (check_out, distinct_outputs, load_mesh, warn_features,
+                                warning_text, working_on)
 from jaxskel.errors import InputError, JaxskelError
 
 SUMMARY_COLUMNS = ("mesh", "output", "status", "joints", "seconds", "warnings", "error")
@@ -186,11 +187,7 @@ class _MeshWarnings:
     return self
 
   def _show(self, message, category, filename, lineno, file=None, line=None):
-    text = " ".join(str(message).split())
-    if issubclass(category, RuntimeWarning) and "encountered" in text:
-      text = f"numerical problem: {text} (extreme or degenerate input values)"
-    elif not (category.__module__ or "").startswith("jaxskel"):
-      text = f"{category.__name__}: {text}"
+    text = warning_text(message, category)
     self.seen[text] = self.seen.get(text, 0) + 1
 
   def __exit__(self, *exc):
