@@ -3,7 +3,9 @@ Chromium (Debian's ``chromium`` driven by the Playwright Python package; never a
 browser), all cells run through JupyterLab's own command, and the rendered page checked: no
 error output, the volumes notebook's slice slider moves the picture, the skeletons notebook's
 plotly 3D view holds the mesh and both skeletons. A passing run saves one screenshot per
-notebook to docs/notebooks/NAME.png.
+notebook: to docs/notebooks/NAME.png (the pictures the README shows) with
+JAXSKEL_SAVE_SCREENSHOTS=1, otherwise to a temporary folder, so that a test run leaves the
+checkout as it was.
 
 Inputs are those of tests/test_notebooks.py (its fixtures): the shipped model (or a tiny
 random-weight one), a procedural character, a fake training workdir and sweep."""
@@ -16,6 +18,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.request
 from pathlib import Path
@@ -26,7 +29,7 @@ from tests.test_notebooks import model_path, training_dirs  # noqa: F401  (fixtu
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = ROOT / "notebooks"
-SHOTS = ROOT / "docs" / "notebooks"
+DOC_SHOTS = ROOT / "docs" / "notebooks"
 CHROMIUM = "/usr/bin/chromium"
 # --headless etc. as asked; SwiftShader gives WebGL (plotly's 3D scenes) without a GPU.
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -172,8 +175,10 @@ def _open_and_run(browser, lab, name: str):
 
 
 def _screenshot(page, name: str):
-  SHOTS.mkdir(parents=True, exist_ok=True)
-  page.screenshot(path=str(SHOTS / f"{name}.png"))
+  folder = (DOC_SHOTS if os.environ.get("JAXSKEL_SAVE_SCREENSHOTS") == "1"
+            else Path(tempfile.gettempdir()) / "jaxskel-notebook-screenshots")
+  folder.mkdir(parents=True, exist_ok=True)
+  page.screenshot(path=str(folder / f"{name}.png"))
 
 
 def _scroll_to(page, locator):
