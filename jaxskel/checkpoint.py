@@ -97,18 +97,11 @@ class Checkpointer:
             np.shape(x), np.asarray(x).dtype if not hasattr(x, "dtype") else x.dtype),
         abstract_state)
     for s in candidates:
-      try:
-        verify_store(os.path.join(self.directory, str(s), "state"))
-        restored = self.manager.restore(s, args=self.ocp.args.Composite(
-            state=self.ocp.args.StandardRestore(abstract), meta=self.ocp.args.JsonRestore()))
-        state, meta = restored["state"], restored["meta"]
-        _check_finite(state)
-        return state, dict(meta or {}), int(s)
-      except Exception as e:  # corrupt or incompatible: never load it half
-        first = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
-        self.log(f"jaxskel: skipping checkpoint {s} in {self.directory}: cannot load it ({first})")
-        if step is not None:
-          return None
+      loaded = self._load(s, abstract)
+      if loaded is not None:
+        return (*loaded, int(s))
+      if step is not None:
+        return None
     return None
 
   def restore_saved(self, step: int) -> tuple[Any, dict] | None:
@@ -116,10 +109,15 @@ class Checkpointer:
     arrays, meta), or None when it cannot be loaded.  What reads only the parameters of a run
     (`jaxskel.inference.load_model`) uses it, so that it needs neither the optimizer nor the
     train state's class."""
+    return self._load(step, None)
+
+  def _load(self, step: int, abstract: Any) -> tuple[Any, dict] | None:
+    """(state, meta) of checkpoint `step` restored into `abstract` (None: as saved), or None,
+    logged, when it is corrupt or incompatible: never a half-loaded state."""
     try:
       verify_store(os.path.join(self.directory, str(step), "state"))
       restored = self.manager.restore(step, args=self.ocp.args.Composite(
-          state=self.ocp.args.StandardRestore(None), meta=self.ocp.args.JsonRestore()))
+          state=self.ocp.args.StandardRestore(abstract), meta=self.ocp.args.JsonRestore()))
       state, meta = restored["state"], restored["meta"]
       _check_finite(state)
       return state, dict(meta or {})

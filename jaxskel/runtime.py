@@ -174,9 +174,33 @@ def enable_compilation_cache() -> None:
     os.makedirs(os.path.join(base, "jax"), exist_ok=True)
   except OSError:
     return  # a read-only home: run without the cache
-  jax.config.update("jax_compilation_cache_dir", os.path.join(base, "jax"))
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
-  jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+  for key, value in zip(_CACHE_OPTIONS, (os.path.join(base, "jax"), 0, 0)):
+    jax.config.update(key, value)
+
+
+# The jax options `enable_compilation_cache` sets (and what a worker process must inherit).
+_CACHE_OPTIONS = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+                  "jax_persistent_cache_min_entry_size_bytes")
+
+
+def compilation_cache_settings() -> dict:
+  """This process's persistent-cache options if it has a cache ({} otherwise), to hand to a
+  spawned worker (`apply_jax_settings`): a worker starts with jax's defaults, so without them
+  every worker of every build compiled its programs again.  No jax import: a process without
+  jax has no cache to hand on."""
+  jax = sys.modules.get("jax")
+  if jax is None or not jax.config.jax_compilation_cache_dir:
+    return {}
+  return {k: getattr(jax.config, k) for k in _CACHE_OPTIONS}
+
+
+def apply_jax_settings(settings: dict) -> None:
+  """`jax.config.update` of each option of `settings` (from `compilation_cache_settings`)."""
+  if settings:
+    import jax
+
+    for key, value in settings.items():
+      jax.config.update(key, value)
 
 
 def quiet_absl() -> None:

@@ -63,8 +63,7 @@ def test_parameters_read_without_orbax_are_orbax_s_bit_for_bit(exported, which, 
   from jaxskel import checkpoint
 
   path = exported[1] if which == "exported" else predict.default_model_path()
-  if path is None:
-    pytest.skip("no shipped model in this installation")
+  assert path is not None, "the repository ships jaxskel/assets/default_model"
   params = os.path.abspath(os.path.join(path, "params"))
   fast = checkpoint._read_saved_arrays(params)
   assert fast is not None

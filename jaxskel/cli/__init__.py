@@ -19,8 +19,8 @@ from typing import Sequence
 
 import jaxskel
 from jaxskel import runtime
-from jaxskel.cli.common import (EXIT_USAGE, Parser, fail,  # noqa: F401  (EXIT_USAGE: public)
-                                warning_text)
+from jaxskel.cli.common import (OUT_OF_MEMORY, EXIT_USAGE,  # noqa: F401  (EXIT_USAGE: public)
+                                Parser, WarningLines, fail, internal_error, out_of_memory)
 from jaxskel.errors import JaxskelError
 
 # The commands in the order `jaxskel --help` lists them.
@@ -100,45 +100,6 @@ def _where(args) -> str | None:
   return getattr(args, "working_on", None) or _primary_input(args)
 
 
-class _Warnings:
-  """Collects Python warnings (numpy's RuntimeWarnings, library UserWarnings) during a command
-  instead of letting Python print them with file names and source lines: each distinct one
-  becomes a single ``jaxskel: warning: ...`` line when the command succeeds (a failing command
-  prints its one error line only)."""
-
-  def __init__(self):
-    self.seen: dict[tuple[str, str], int] = {}
-
-  def __enter__(self):
-    import warnings
-
-    self._ctx = warnings.catch_warnings()  # the filters stay as they are (libraries' own too)
-    self._ctx.__enter__()
-    warnings.showwarning = self._show
-    return self
-
-  def _show(self, message, category, filename, lineno, file=None, line=None):
-    text = warning_text(message, category)
-    key = (category.__name__, text)
-    self.seen[key] = self.seen.get(key, 0) + 1
-
-  def __exit__(self, *exc):
-    self._ctx.__exit__(*exc)
-    return False
-
-  def print(self, where: str | None) -> None:
-    prefix = f"{where}: " if where else ""
-    for (_, text), n in self.seen.items():
-      print(f"jaxskel: warning: {prefix}{text}" + (f" ({n} times)" if n > 1 else ""),
-            file=sys.stderr)
-
-
-def _out_of_memory(e: BaseException) -> bool:
-  return isinstance(e, MemoryError) or (
-      type(e).__name__ in ("XlaRuntimeError", "JaxRuntimeError") and "RESOURCE_EXHAUSTED" in
-      str(e))
-
-
 def main(argv: Sequence[str] | None = None) -> int:
   if argv is None:  # the `jaxskel` program itself (not a call from Python): tune malloc first
     cmd = runtime.reexec_command()
@@ -151,7 +112,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
   parser = build_parser()
   args = None
-  caught = _Warnings()
+  caught = WarningLines()
   try:
     args, unknown = parser.parse_known_args(argv)
     if unknown and not getattr(args, "allow_unknown", False):
@@ -183,15 +144,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 130
   except Exception as e:  # the last line of defence: no traceback unless asked for
     # (MemoryError is an Exception too)
-    if _out_of_memory(e):
+    if out_of_memory(e):
       where = _where(args)
-      return fail(f"{where + ': ' if where else ''}out of memory (try a lower --resolution, "
-                  "a smaller mesh or a smaller --max-faces)")
+      return fail(f"{where + ': ' if where else ''}{OUT_OF_MEMORY}")
     if os.environ.get("JAXSKEL_DEBUG"):
       raise
-    first = str(e).splitlines()[0] if str(e) else ""
-    print(f"jaxskel: internal error: {type(e).__name__}: {first} "
-          "(set JAXSKEL_DEBUG=1 for the traceback; please report it)", file=sys.stderr)
+    print(f"jaxskel: {internal_error(e)}", file=sys.stderr)
     return 1
 
 

@@ -88,6 +88,62 @@ def warning_text(message, category) -> str:
   return text
 
 
+class WarningLines:
+  """Collects Python warnings during a command (or one mesh of a batch) instead of letting Python
+  print them with file names and source lines: each distinct one becomes a single line
+  (`warning_text`, "(N times)" when repeated).  The filters stay as they are (libraries' own
+  too), except that the `always` categories show every time."""
+
+  def __init__(self, always: tuple = ()):
+    self.always = always
+    self.seen: dict[tuple[str, str], int] = {}
+
+  def __enter__(self):
+    import warnings
+
+    self._ctx = warnings.catch_warnings()
+    self._ctx.__enter__()
+    for category in self.always:
+      warnings.simplefilter("always", category)
+    warnings.showwarning = self._show
+    return self
+
+  def _show(self, message, category, filename, lineno, file=None, line=None):
+    key = (category.__name__, warning_text(message, category))
+    self.seen[key] = self.seen.get(key, 0) + 1
+
+  def __exit__(self, *exc):
+    self._ctx.__exit__(*exc)
+    return False
+
+  def lines(self) -> list[str]:
+    return [text + (f" ({n} times)" if n > 1 else "") for (_, text), n in self.seen.items()]
+
+  def print(self, where: str | None) -> None:
+    """Each line as ``jaxskel: warning: WHERE: ...`` on stderr."""
+    prefix = f"{where}: " if where else ""
+    for text in self.lines():
+      print(f"jaxskel: warning: {prefix}{text}", file=sys.stderr)
+
+
+def out_of_memory(e: BaseException) -> bool:
+  """A MemoryError, or XLA running out of memory."""
+  return isinstance(e, MemoryError) or (
+      type(e).__name__ in ("XlaRuntimeError", "JaxRuntimeError") and "RESOURCE_EXHAUSTED" in
+      str(e))
+
+
+OUT_OF_MEMORY = ("out of memory (try a lower --resolution, a smaller mesh or a smaller "
+                 "--max-faces)")
+
+
+def internal_error(e: BaseException) -> str:
+  """The one line an unexpected exception becomes (no traceback unless JAXSKEL_DEBUG is set)."""
+  first = str(e).splitlines()[0] if str(e) else ""
+  return (f"internal error: {type(e).__name__}: {first} "
+          "(set JAXSKEL_DEBUG=1 for the traceback; please report it)")
+
+
 def warn_as_lines(fn, category, prefix: str = "", *, keep_others: bool = False):
   """Runs fn() turning warnings of `category` into 'jaxskel: warning: PREFIXmessage' lines,
   printed when fn() returns.  Other warnings are dropped, or with `keep_others` passed on as

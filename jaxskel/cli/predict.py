@@ -20,8 +20,9 @@ import time
 
 import numpy as np
 
-from jaxskel.cli.common import (check_out, distinct_outputs, load_mesh, warn_features,
-                                warning_text, working_on)
+from jaxskel.cli.common import (OUT_OF_MEMORY, WarningLines, check_out, distinct_outputs,
+                                internal_error, load_mesh, out_of_memory, warn_features,
+                                working_on)
 from jaxskel.errors import InputError, JaxskelError
 
 SUMMARY_COLUMNS = ("mesh", "output", "status", "joints", "seconds", "warnings", "error")
@@ -169,41 +170,6 @@ def _predict_to(path: str, out: str, volumes: str | None, model, opts, t_model: 
   return sk.num_joints, line, timings
 
 
-class _MeshWarnings:
-  """The warnings of one mesh of a batch as text lines (the command's collector's wording),
-  for its CSV row and for lines that name the mesh; the filters stay as they are, but the
-  feature warnings always show (each mesh has its own)."""
-
-  def __enter__(self):
-    import warnings
-
-    from jaxskel.features import FeatureWarning
-
-    self.seen: dict[str, int] = {}
-    self._ctx = warnings.catch_warnings()
-    self._ctx.__enter__()
-    warnings.simplefilter("always", FeatureWarning)
-    warnings.showwarning = self._show
-    return self
-
-  def _show(self, message, category, filename, lineno, file=None, line=None):
-    text = warning_text(message, category)
-    self.seen[text] = self.seen.get(text, 0) + 1
-
-  def __exit__(self, *exc):
-    self._ctx.__exit__(*exc)
-    return False
-
-  def lines(self) -> list[str]:
-    return [t + (f" ({n} times)" if n > 1 else "") for t, n in self.seen.items()]
-
-
-def _out_of_memory(e: BaseException) -> bool:
-  return isinstance(e, MemoryError) or (
-      type(e).__name__ in ("XlaRuntimeError", "JaxRuntimeError") and "RESOURCE_EXHAUSTED" in
-      str(e))
-
-
 def _one(task, model, opts, t_model: float = 0.0) -> dict:
   """One mesh of a batch as its summary row (plus the lines to print): a user error, running
   out of memory or an internal error becomes the row's error, never an exception."""
@@ -211,7 +177,9 @@ def _one(task, model, opts, t_model: float = 0.0) -> dict:
   row = dict(mesh=path, output="", status="ok", joints="", seconds=0.0, warnings=[], error="",
              line="", timings="", internal=False)
   t0 = time.perf_counter()
-  with _MeshWarnings() as caught:
+  from jaxskel.features import FeatureWarning
+
+  with WarningLines(always=(FeatureWarning,)) as caught:  # each mesh has its own
     try:
       row["joints"], row["line"], row["timings"] = _predict_to(path, out, volumes, model, opts,
                                                                t_model)
@@ -219,14 +187,12 @@ def _one(task, model, opts, t_model: float = 0.0) -> dict:
     except JaxskelError as e:
       row["status"], row["error"] = "error", str(e)
     except Exception as e:  # noqa: BLE001 - one mesh's failure must not end the batch
-      if not _out_of_memory(e) and os.environ.get("JAXSKEL_DEBUG"):
+      oom = out_of_memory(e)
+      if not oom and os.environ.get("JAXSKEL_DEBUG"):
         raise
       row["status"] = "error"
-      row["error"] = ("out of memory (try a lower --resolution, a smaller mesh or a smaller "
-                      "--max-faces)" if _out_of_memory(e) else
-                      f"internal error: {type(e).__name__}: {(str(e).splitlines() or [''])[0]} "
-                      "(set JAXSKEL_DEBUG=1 for the traceback; please report it)")
-      row["internal"] = not _out_of_memory(e)
+      row["error"] = OUT_OF_MEMORY if oom else internal_error(e)
+      row["internal"] = not oom
   prefix = f"{path}: "
   if row["error"].startswith(prefix):
     row["error"] = row["error"][len(prefix):]

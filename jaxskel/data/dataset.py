@@ -37,6 +37,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
+from jaxskel import runtime
 from jaxskel.data.dataset_export import export_split
 from jaxskel.data.reader import (ConcatSource, SkeletonSource, joint_histogram_png,
                                  mirror_example, pad_record, stats)
@@ -210,7 +211,7 @@ def build(items: list[Item], out_dir: str | os.PathLike, *, cfg: BuildConfig = B
   if todo:
     if workers > 1:
       ctx = multiprocessing.get_context("spawn")
-      with ctx.Pool(workers, initializer=_worker_init, initargs=(_compilation_cache(),)) as pool:
+      with ctx.Pool(workers, initializer=_worker_init, initargs=(runtime.compilation_cache_settings(),)) as pool:
         results = pool.imap_unordered(_worker, todo)
         skipped += _collect(results, progress, skipped_path)
     else:
@@ -228,26 +229,10 @@ def build(items: list[Item], out_dir: str | os.PathLike, *, cfg: BuildConfig = B
   return manifest
 
 
-def _compilation_cache() -> dict:
-  """This process's persistent XLA compilation cache settings, if it has a cache (the CLI turns
-  one on), for the workers: a spawned worker starts with jax's defaults, so without them every
-  worker of every build compiled the feature and winding-number programs again (~5 s)."""
-  jax = sys.modules.get("jax")
-  if jax is None or not jax.config.jax_compilation_cache_dir:
-    return {}
-  return {k: getattr(jax.config, k) for k in (
-      "jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-      "jax_persistent_cache_min_entry_size_bytes")}
-
-
 def _worker_init(cache: dict | None = None):
   os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
                         "intra_op_parallelism_threads=1")
-  if cache:
-    import jax
-
-    for key, value in cache.items():
-      jax.config.update(key, value)
+  runtime.apply_jax_settings(cache or {})  # the parent's compilation cache
 
 
 def _collect(results: Iterable, progress: Progress, skipped_path: str) -> int:
