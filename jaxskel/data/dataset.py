@@ -211,7 +211,8 @@ def build(items: list[Item], out_dir: str | os.PathLike, *, cfg: BuildConfig = B
   if todo:
     if workers > 1:
       ctx = multiprocessing.get_context("spawn")
-      with ctx.Pool(workers, initializer=_worker_init, initargs=(runtime.compilation_cache_settings(),)) as pool:
+      cache = runtime.compilation_cache_settings()
+      with ctx.Pool(workers, initializer=_worker_init, initargs=(cache,)) as pool:
         results = pool.imap_unordered(_worker, todo)
         skipped += _collect(results, progress, skipped_path)
     else:
