@@ -10,16 +10,17 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import sys
 import time
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from jaxskel import model as model_lib
+from jaxskel import aot
 from jaxskel import symmetry
 from jaxskel.errors import InputError, JaxskelError
+from jaxskel.experiment import ModelConfig
 from jaxskel.io.meshes import Mesh
 from jaxskel.io.rig import Skeleton
 # The post-processing's names, importable from here as before.
@@ -32,7 +33,7 @@ from jaxskel.postprocess import (  # noqa: F401
 class LoadedModel:
   params: Any
   batch_stats: Any
-  cfg: model_lib.ModelConfig
+  cfg: ModelConfig
   channels: tuple[int, ...]
   source: str
   card: dict = dataclasses.field(default_factory=dict)
@@ -173,7 +174,7 @@ def load_exported(path: str) -> LoadedModel:
       raise InputError(mj, f"{key!r} is missing or not a JSON {word}")
   if not isinstance(meta.get("card", {}), (dict, type(None))):
     raise InputError(mj, "'card' is not a JSON object")
-  mcfg = _config_of(mj, "'model'", lambda: config.from_dict(model_lib.ModelConfig,
+  mcfg = _config_of(mj, "'model'", lambda: config.from_dict(ModelConfig,
                                                             meta["model"]))
   channels = meta["channels"]
   if (not channels or len(channels) > len(CHANNELS) or any(
@@ -204,35 +205,38 @@ MAX_MODEL_JSON_BYTES = 16 * 2**20
 
 def _checked_call(model: LoadedModel, fn, *args):
   """Runs the network; parameters that do not fit the model's config (a hand-edited or
-  mismatched model folder) are an `InputError` naming the model, not a flax traceback."""
-  import flax
-
+  mismatched model folder) are an `InputError` naming the model, not a flax traceback.  (flax
+  is imported only where a program is traced: a flax error can only come from there.)"""
   try:
     return fn(*args)
-  except flax.errors.FlaxError as e:
-    raise InputError(model.source, "its parameters do not match its config: "
-                     f"{str(e).split(' (https://')[0].splitlines()[0]}") from None
   except (TypeError, ValueError) as e:
     if "shape" not in str(e) and "dimension" not in str(e):
       raise
     raise InputError(model.source, "its parameters do not match its config: "
                      f"{str(e).splitlines()[0][:300]}") from None
+  except Exception as e:
+    errors = sys.modules.get("flax.errors")
+    if errors is None or not isinstance(e, errors.FlaxError):
+      raise
+    raise InputError(model.source, "its parameters do not match its config: "
+                     f"{str(e).split(' (https://')[0].splitlines()[0]}") from None
 
 
-@functools.lru_cache(maxsize=8)
-def _encode_fn(cfg: model_lib.ModelConfig):
-  return jax.jit(lambda params, stats, volume: model_lib.encode(params, stats, volume, cfg=cfg))
+@aot.jit(static_argnames=("cfg",))
+def _encode(params, stats, volume, *, cfg: ModelConfig):
+  from jaxskel import model as model_lib  # flax: only to trace (aot keeps the traced program)
+
+  return model_lib.encode(params, stats, volume, cfg=cfg)
 
 
-@functools.lru_cache(maxsize=8)
-def _decode_fn(cfg: model_lib.ModelConfig):
-  def f(params, stats, encoded, control):
-    outs, _ = model_lib.apply(params, stats, None, control, train=False, rng=None, cfg=cfg,
-                              encoded=encoded)
-    joint, bone = outs[-1]
-    return jax.nn.sigmoid(joint[0]), jax.nn.sigmoid(bone[0])
+@aot.jit(static_argnames=("cfg",))
+def _decode(params, stats, encoded, control, *, cfg: ModelConfig):
+  from jaxskel import model as model_lib
 
-  return jax.jit(f)
+  outs, _ = model_lib.apply(params, stats, None, control, train=False, rng=None, cfg=cfg,
+                            encoded=encoded)
+  joint, bone = outs[-1]
+  return jax.nn.sigmoid(joint[0]), jax.nn.sigmoid(bone[0])
 
 
 def encode(model: LoadedModel, volume) -> Any:
@@ -240,8 +244,8 @@ def encode(model: LoadedModel, volume) -> Any:
   first module's encoder), computed once per mesh; `probability_maps(..., encoded=)` reuses
   them for any granularity."""
   x = np.moveaxis(volume.channels[list(model.channels)], 0, -1)[None].astype(np.float32)
-  return _checked_call(model, _encode_fn(model.cfg), model.params, model.batch_stats,
-                       jnp.asarray(x))
+  return _checked_call(model, functools.partial(_encode, cfg=model.cfg), model.params,
+                       model.batch_stats, x)
 
 
 def probability_maps(model: LoadedModel, volume, control: float, *, encoded: Any = None
@@ -250,8 +254,8 @@ def probability_maps(model: LoadedModel, volume, control: float, *, encoded: Any
   (no symmetry averaging).  `encoded` (from `encode`) skips the granularity-independent part."""
   if encoded is None:
     encoded = encode(model, volume)
-  jp, bp = _checked_call(model, _decode_fn(model.cfg), model.params, model.batch_stats, encoded,
-                         jnp.asarray([control], jnp.float32))
+  jp, bp = _checked_call(model, functools.partial(_decode, cfg=model.cfg), model.params,
+                         model.batch_stats, encoded, np.asarray([control], np.float32))
   return np.asarray(jp), np.asarray(bp)
 
 

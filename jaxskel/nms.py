@@ -16,6 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxskel import aot
+
 Array = jax.Array
 
 
@@ -60,7 +62,7 @@ def _soft_nms(prob: Array, inv: Array, threshold: Array, *, max_joints: int
 
 # Compiled once per (map shape, max_joints): σ and the threshold are traced, so a grid over
 # them (`jaxskel tune`) reuses one compilation.
-_soft_nms_compiled = jax.jit(_soft_nms, static_argnames=("max_joints",))
+_soft_nms_compiled = aot.jit(_soft_nms, static_argnames=("max_joints",))
 
 
 def _traced_scalars(cfg: NMSConfig) -> tuple[np.float32, np.float32]:

@@ -160,6 +160,13 @@ def set_host_devices(n: int) -> None:
                          f"XLA_FLAGS={flag})")
 
 
+def cache_base() -> str:
+  """jaxskel's cache folder: ``$JAXSKEL_CACHE``, default ``~/.cache/jaxskel`` (compiled XLA
+  programs in ``jax/``, exported traced ones in ``exported/``, `jaxskel.aot`)."""
+  return os.environ.get("JAXSKEL_CACHE") or os.path.join(os.path.expanduser("~"), ".cache",
+                                                         "jaxskel")
+
+
 def enable_compilation_cache() -> None:
   """XLA programs (the feature kernels, the network) are compiled once per machine, not once per
   process: a persistent cache under ``$JAXSKEL_CACHE/jax`` (default ``~/.cache/jaxskel/jax``),
@@ -168,8 +175,7 @@ def enable_compilation_cache() -> None:
 
   if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     return
-  base = os.environ.get("JAXSKEL_CACHE") or os.path.join(os.path.expanduser("~"), ".cache",
-                                                          "jaxskel")
+  base = cache_base()
   try:
     os.makedirs(os.path.join(base, "jax"), exist_ok=True)
   except OSError:

@@ -18,8 +18,8 @@ PACKAGE = Path(__file__).resolve().parents[1] / "jaxskel"
 LAYERS: dict[str, int] = {
     # 0: no computation, no jax
     "errors": 0, "config": 0, "runtime": 0, "progress": 0, "experiment": 0,
-    # 1: files in and out (checkpoint: the only importer of orbax)
-    "io": 1, "checkpoint": 1,
+    # 1: files in and out (checkpoint: the only importer of orbax), programs kept on disk (aot)
+    "io": 1, "checkpoint": 1, "aot": 1,
     # 2: geometry on arrays
     "features": 2, "symmetry": 2, "ops": 2,
     # 3: the stages

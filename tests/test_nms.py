@@ -42,13 +42,16 @@ def test_known_peaks_and_stopping():
   assert int(np.asarray(capped[2]).sum()) == 7
 
 
-def test_sigma_and_threshold_do_not_recompile():
+def test_sigma_and_threshold_do_not_recompile(monkeypatch):
   """σ and the threshold are traced: a 3 × 3 grid over them at one max_joints traces the loop
-  once; another max_joints (a static size) once more.  Every point still equals the loop."""
+  once; another max_joints (a static size) once more.  Every point still equals the loop.
+  (The jit under `aot.jit`, with no programs kept on disk, whatever an earlier test set.)"""
+  monkeypatch.setenv("JAXSKEL_EXPORT_CACHE", "0")
   prob = gaussian_filter(np.random.default_rng(7).uniform(size=(11, 7, 5)), 1.2)
   prob = (prob / prob.max()).astype(np.float32)
-  nms._soft_nms_compiled.clear_cache()
-  assert nms._soft_nms_compiled._cache_size() == 0
+  jitted = nms._soft_nms_compiled.jitted
+  jitted.clear_cache()
+  assert jitted._cache_size() == 0
   for sigma in (1.5, 2.5, 4.0):
     for threshold in (0.05, 0.2, 0.6):
       cfg = NMSConfig(sigma=sigma, threshold=threshold, max_joints=16)
@@ -58,9 +61,9 @@ def test_sigma_and_threshold_do_not_recompile():
       assert k == len(ref_pos)
       np.testing.assert_array_equal(np.asarray(pos)[:k], ref_pos)
       np.testing.assert_allclose(np.asarray(score)[:k], ref_score, rtol=1e-5)
-      assert nms._soft_nms_compiled._cache_size() == 1
+      assert jitted._cache_size() == 1
   nms.soft_nms_jit(prob, cfg=NMSConfig(max_joints=8))
-  assert nms._soft_nms_compiled._cache_size() == 2
+  assert jitted._cache_size() == 2
 
 
 def test_unjitted_equals_jitted():

@@ -47,15 +47,18 @@ def test_grid_points_equal_direct_predictions(tiny_model):
   assert tune.best_row(rows, metric="mr_ref")["mr_ref"] == max(r["mr_ref"] for r in rows)
 
 
-def test_a_sigma_threshold_grid_compiles_soft_nms_once(tiny_model):
-  """2 σ × 2 thresholds (× 2 granularities): one soft-NMS compilation for the whole grid."""
+def test_a_sigma_threshold_grid_compiles_soft_nms_once(tiny_model, monkeypatch):
+  """2 σ × 2 thresholds (× 2 granularities): one soft-NMS compilation for the whole grid (the
+  jit under `aot.jit`, with no programs kept on disk)."""
+  monkeypatch.setenv("JAXSKEL_EXPORT_CACHE", "0")
   mesh, ref = capsule_humanoid(sections=8)
   grid = tune.TuneGrid(sigmas=(2.5, 5.0), thresholds=(0.05, 0.3), controls=(0.02, 0.4))
-  nms._soft_nms_compiled.clear_cache()
+  jitted = nms._soft_nms_compiled.jitted
+  jitted.clear_cache()
   rows = tune.tune([("h", mesh, ref)], model=tiny_model, grid=grid,
                    base=predict.PredictConfig(nms=nms.NMSConfig(max_joints=6)))
   assert len(rows) == 8
-  assert nms._soft_nms_compiled._cache_size() == 1
+  assert jitted._cache_size() == 1
 
 
 def test_table_and_bad_grids(tmp_path):

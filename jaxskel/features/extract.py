@@ -20,8 +20,8 @@ FLAT_TOLERANCE = 1e-9  # smallest / largest singular value of the centred vertic
 def numpy_rng(key) -> np.random.Generator:
   """A numpy Generator seeded from a JAX PRNG key (typed or raw uint32), so that every random
   choice of the features is a function of the key."""
-  if key is None:
-    key = jax.random.PRNGKey(0)
+  if key is None:  # jax.random.PRNGKey(0)'s data, without running jax for it
+    return np.random.default_rng([0, 0])
   try:
     data = jax.random.key_data(key)
   except TypeError:

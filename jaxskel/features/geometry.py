@@ -11,6 +11,8 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
 
+from jaxskel import aot
+
 
 def dedupe_faces(faces: np.ndarray) -> np.ndarray:
   """Drops faces that repeat another face's vertex set (either orientation), keeping the first."""
@@ -212,7 +214,7 @@ def _box_distances(tris, lo, ids, *, k, n, band):
   return idx, d2, ok & (d2 <= band * band)
 
 
-@functools.partial(jax.jit, static_argnames=("k", "n", "band"))
+@aot.jit(static_argnames=("k", "n", "band"))
 def _band_chunk(tris, lo, ids, best_d2, best_id, *, k, n, band):
   """One chunk of the narrow band: returns the running (min squared distance, argmin triangle)
   per voxel."""
@@ -228,7 +230,7 @@ def _band_chunk(tris, lo, ids, best_d2, best_id, *, k, n, band):
   return jnp.where(better, cmin, best_d2), jnp.where(better, carg, best_id)
 
 
-@functools.partial(jax.jit, static_argnames=("n", "band"))
+@aot.jit(static_argnames=("n", "band"))
 def _band_pairs(tris, vox, best_d2, best_id, *, n, band):
   """Explicit (voxel, triangle) pairs: tris (9, P) corners, vox (4, P) int32: voxel x, y, z and
   the triangle id (-1 = padding).  Same running (min, argmin) update as `_band_chunk`."""
@@ -319,8 +321,10 @@ def band_distances(tris_vox: np.ndarray, *, n: int, band: float, small_extent: f
   ids = np.arange(len(t), dtype=np.int32)
   extent = (t.max(axis=1) - t.min(axis=1)).max(axis=1)
   small = extent <= small_extent
-  best_d2 = jnp.full(n ** 3, jnp.inf, jnp.float32)
-  best_id = jnp.full(n ** 3, -1, jnp.int32)
+  # numpy in and out of every chunk: one program for every call (a jax array passed back in
+  # would make its second call compile another).
+  best_d2 = np.full(n ** 3, np.inf, np.float32)
+  best_id = np.full(n ** 3, -1, np.int32)
   st, sid = t[small].astype(np.float32), ids[small]
   k = int(np.floor(small_extent + 2 * band)) + 1
   lo = np.ceil(st.min(axis=1) - band).astype(np.int32) if len(st) else np.zeros((0, 3), np.int32)
@@ -330,8 +334,8 @@ def band_distances(tris_vox: np.ndarray, *, n: int, band: float, small_extent: f
     lo_c = np.zeros((chunk, 3), np.int32)
     id_c = np.full(chunk, -1, np.int32)
     tri_c[: e - s], lo_c[: e - s], id_c[: e - s] = st[s:e], lo[s:e], sid[s:e]
-    best_d2, best_id = _band_chunk(tri_c, lo_c, id_c, best_d2, best_id, k=k, n=n,
-                                   band=float(band))
+    best_d2, best_id = (np.asarray(x) for x in _band_chunk(tri_c, lo_c, id_c, best_d2, best_id,
+                                                           k=k, n=n, band=float(band)))
   big = ~small
   if big.any():
     table = triangle_table(t)
@@ -343,7 +347,8 @@ def band_distances(tris_vox: np.ndarray, *, n: int, band: float, small_extent: f
         vx[3, : e - s] = tid[s:e]
         tr = np.zeros((9, pair_chunk), np.float32)
         tr[:, : e - s] = np.take(table, tid[s:e], axis=1)
-        best_d2, best_id = _band_pairs(tr, vx, best_d2, best_id, n=n, band=float(band))
+        best_d2, best_id = (np.asarray(x) for x in _band_pairs(tr, vx, best_d2, best_id, n=n,
+                                                               band=float(band)))
   return np.asarray(best_d2), np.asarray(best_id)
 
 
@@ -399,7 +404,7 @@ def ray_triangle(origins: np.ndarray, dirs: np.ndarray, table: TriangleTable, tr
   return np.where(hit, t, np.inf)
 
 
-@functools.partial(jax.jit, static_argnames=("n",))
+@aot.jit(static_argnames=("n",))
 def _sweep_x(feet, *, n: int):
   """Closest-point sweeps along +x then -x: every voxel takes the best of its own foot point and
   those of the 9 voxels of the previous x slice (3 × 3 around it).  feet: (4, N, N, N),
@@ -445,7 +450,7 @@ def sweep_closest_points(feet: np.ndarray, *, n: int, rounds: int = 1) -> np.nda
   return f
 
 
-@functools.partial(jax.jit, static_argnames=("k", "n", "band"))
+@aot.jit(static_argnames=("k", "n", "band"))
 def _pair_chunk(tris, lo, ids, *, k, n, band):
   """(flat voxel index or n³, triangle id) of the pairs of a chunk within `band` voxels."""
   idx, _, ok = _box_distances(tris, lo, ids, k=k, n=n, band=band)
@@ -490,7 +495,7 @@ def band_triangle_lists(tris_vox: np.ndarray, *, n: int, band: float,
   return offsets, tri
 
 
-@functools.partial(jax.jit, static_argnames=("n",))
+@aot.jit(static_argnames=("n",))
 def _grid_to_triangles(tris, *, n: int):
   """For every voxel centre (voxel units) and one triangle per voxel (9 × n³ float32: corners
   a, b, c), the distance and the closest point (4 × n³)."""

@@ -11,7 +11,6 @@ radius r gives k1 = k2 = +1/r with outward normals).
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
@@ -19,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.spatial
 
+from jaxskel import aot
 from jaxskel.features import geometry
 from jaxskel.features.volume import FeatureConfig, Grid
 
@@ -151,7 +151,7 @@ def fit_patch(p, n, q, qn, cos_max):
   return jnp.where(ok, k1, 0), jnp.where(ok, k2, 0), ok
 
 
-@functools.partial(jax.jit, static_argnames=("cos_max",))
+@aot.jit(static_argnames=("cos_max",))
 def _fit_curvatures(p, n, q, qn, *, cos_max):
   """`fit_patch` over a batch: p, n (S, 3); q, qn (S, K, 3)."""
   return jax.vmap(fit_patch, in_axes=(0, 0, 0, 0, None))(p, n, q, qn, cos_max)
