@@ -58,6 +58,10 @@ class BindConfig:
     than this to either end of a visibility segment are ignored (so a bone lying on or just
     outside the surface is still seen, and grazing hits next to the vertex do not block it); the
     vertex's own triangles never block.
+  visibility_engine: "exact" (`_SegmentTester`: float64 Möller–Trumbore on the triangles of a
+    cell grid, bit for bit reproducible), "embree" (Embree's float32 occlusion query on the
+    segment shortened by the tolerance at both ends, ~10x faster; a vertex's own triangles meet
+    such a segment only where it lies in their plane) or "auto" (Embree where embreex imports).
   tie_tolerance: bones whose distance is within this relative tolerance of the nearest visible
     bone's share p_i equally (a vertex nearest to a joint is equidistant to the bone ending there
     and the bone starting there).
@@ -75,6 +79,7 @@ class BindConfig:
   visibility: bool = True
   visibility_candidates: int = 4
   visibility_tolerance: float = 1e-3
+  visibility_engine: str = "auto"
   tie_tolerance: float = 1e-4
   leaf_tips: bool = True
   min_weight: float = 0.01
@@ -91,6 +96,9 @@ class BindConfig:
     if not (0 <= self.visibility_tolerance < 0.5):
       raise InputError(None, "visibility_tolerance must be in [0, 0.5), "
                        f"got {self.visibility_tolerance}")
+    if self.visibility_engine not in ("auto", "embree", "exact"):
+      raise InputError(None, "visibility_engine must be 'auto', 'embree' or 'exact', "
+                       f"got {self.visibility_engine!r}")
     if not (0 <= self.tie_tolerance < 1):
       raise InputError(None, f"tie_tolerance must be in [0, 1), got {self.tie_tolerance}")
     if not (0 <= self.min_weight < 1):
@@ -342,7 +350,7 @@ def _visible_candidates(v: np.ndarray, f: np.ndarray, cand_d: np.ndarray, cand_q
   """
   n, k = cand_d.shape
   visible = np.zeros((n, k), bool)
-  tester = _SegmentTester(v, f, diag)
+  tester = _tester(v, f, diag, cfg.visibility_engine)
   dmin = np.full(n, np.inf)
   tol_abs = cfg.visibility_tolerance * diag
   same = 1e-9 * diag
@@ -361,6 +369,72 @@ def _visible_candidates(v: np.ndarray, f: np.ndarray, cand_d: np.ndarray, cand_q
     found = idx[visible[idx, r] & ~np.isfinite(dmin[idx])]
     dmin[found] = cand_d[found, r]
   return visible
+
+
+def _worker_threads() -> int:
+  """Threads for the visibility batches: the CPUs this process may use (at most 8)."""
+  import os
+
+  try:
+    n = len(os.sched_getaffinity(0))
+  except (AttributeError, OSError):
+    n = os.cpu_count() or 1
+  return max(1, min(8, n))
+
+
+def _tester(v: np.ndarray, f: np.ndarray, diag: float, engine: str):
+  from jaxskel.ops import rays
+
+  if engine == "embree" and not rays.embree_available():
+    raise InputError(None, "visibility_engine='embree' needs the embreex package "
+                     "(pip install embreex)")
+  if engine == "exact" or not rays.embree_available():
+    return _SegmentTester(v, f, diag)
+  return _EmbreeTester(v, f, diag)
+
+
+class _EmbreeTester:
+  """`_SegmentTester`'s question asked of Embree: whether the segment from a vertex to a point,
+  less `tol_abs` at each end, crosses a triangle.
+
+  Embree's test is watertight on edges that two triangles share, but a segment that runs along
+  an edge with one triangle only (an open boundary: the rim of a sleeve) may pass it where the
+  exact test's edge margin blocks it.  So the segments Embree lets through are tested again,
+  exactly, against the triangles with a boundary edge alone (few: the exact test's cost is in
+  the number of triangles near each segment).  A vertex's own triangles cannot block the
+  shortened segment unless it lies in their plane.  On the tests' shapes the answers are the
+  exact test's; on the README mesh and real-dev characters the weights were the same bits
+  (docs/LOG.md, issue 16, session 8)."""
+
+  def __init__(self, v: np.ndarray, f: np.ndarray, diag: float):
+    from jaxskel.ops.rays import RayScene
+
+    self.v = v
+    self.scene = RayScene(v, f)
+    rim = _boundary_faces(f)
+    self.rim = _SegmentTester(v, f[rim], diag) if rim.any() else None
+
+  def blocked(self, vid: np.ndarray, target: np.ndarray, tol_abs: float) -> np.ndarray:
+    origin = self.v[vid]
+    dvec = target - origin
+    length = np.linalg.norm(dvec, axis=1)
+    live = np.flatnonzero(length > 2 * tol_abs)  # a vertex (almost) on the bone sees it
+    out = np.zeros(len(vid), bool)
+    if len(live) == 0:
+      return out
+    step = dvec[live] * (tol_abs / length[live])[:, None]
+    out[live] = self.scene.occluded(origin[live] + step, target[live] - step)
+    if self.rim is not None:
+      again = np.flatnonzero(~out)
+      out[again] = self.rim.blocked(vid[again], target[again], tol_abs)
+    return out
+
+
+def _boundary_faces(f: np.ndarray) -> np.ndarray:
+  """Which faces have an edge that no other face has."""
+  e = np.sort(np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=1).reshape(-1, 2), 1)
+  _, inverse, counts = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+  return (counts[inverse.reshape(-1)] == 1).reshape(-1, 3).any(1)
 
 
 def _cross3(a, b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -461,13 +535,26 @@ class _SegmentTester:
     span = (t1 - t0) * np.linalg.norm(dvec, axis=1)
     pieces = np.where(t1 >= t0, np.maximum(np.ceil(span / self.h), 1), 0).astype(np.int64)
     ends = np.cumsum(pieces)
-    lo = 0
+    parts, lo = [], 0
     while lo < len(vid):  # batches of about _CHUNK pieces
       hi = max(lo + 1, int(np.searchsorted(ends, ends[lo] - pieces[lo] + self._CHUNK, "right")))
-      part = slice(lo, hi)
+      parts.append(slice(lo, hi))
+      lo = hi
+
+    def run(part):
       out[part] = self._blocked(vid[part], target[part], t0[part], t1[part], pieces[part],
                                 tol_abs)
-      lo = hi
+
+    threads = min(len(parts), _worker_threads())
+    if threads <= 1:
+      for part in parts:
+        run(part)
+    else:  # numpy releases the GIL in the array operations: the batches run side by side
+      from concurrent.futures import ThreadPoolExecutor
+
+      with ThreadPoolExecutor(threads) as pool:
+        for _ in pool.map(run, parts):
+          pass
     return out
 
   def _blocked(self, vid, target, t0, t1, pieces, tol_abs):

@@ -12,11 +12,13 @@ import numpy as np
 import pytest
 import trimesh
 
+from jaxskel import binding
 from jaxskel.binding import (BindConfig, _cotan_system, _diffuse, _SegmentTester, bind_skin,
                              nearest_bone_weights)
 from jaxskel.errors import InputError
 from jaxskel.io import rigged
 from jaxskel.io.rig import Skeleton
+from jaxskel.ops.rays import embree_available
 
 
 # ------------------------------------------------------------------------------------ geometry
@@ -212,6 +214,16 @@ def test_segment_visibility_matches_trimesh_ray_casting():
   assert search.slot is not None
   search.slot = None
   np.testing.assert_array_equal(search.blocked(vid, target, tol), want)
+  # Embree's occlusion query on the shortened segments: the same answers.
+  if embree_available():
+    np.testing.assert_array_equal(binding._EmbreeTester(v, f, 1.0).blocked(vid, target, tol), want)
+  # Batches on worker threads (as many as the CPUs) or on this one: the same answers.
+  small = _SegmentTester(v, f, 1.0)
+  small._CHUNK = 64  # many batches
+  for threads in (1, 2, 3):
+    with pytest.MonkeyPatch.context() as mp:
+      mp.setattr(binding, "_worker_threads", lambda: threads)
+      np.testing.assert_array_equal(small.blocked(vid, target, tol), want)
 
 
 def test_heat_is_a_partition_of_unity_before_pruning():
@@ -385,3 +397,21 @@ def test_real_characters_agree_with_their_artists_better_than_nearest_bone(real_
   assert heat[:, 0].mean() < near[:, 0].mean() - 0.03
   assert np.mean(heat[:, 0] < near[:, 0]) >= 0.75
   assert heat[:, 1].mean() > near[:, 1].mean() - 0.02
+
+
+@pytest.mark.skipif(not embree_available(), reason="embreex is not installed")
+def test_embree_visibility_gives_the_exact_tests_weights_on_real_characters(real_dev):
+  """The Embree engine (with the exact test on boundary triangles) against the exact engine,
+  on the 16 artist rigs of real-dev (open, low-poly meshes, many boundaries): the same weights,
+  bit for bit."""
+  for path in sorted((real_dev / "originals").glob("*.glb")):
+    mesh, rig, _ = rigged.import_rig(path, clean=True)
+    got, want = (bind_skin(mesh.vertices, mesh.faces, rig.skeleton,
+                           cfg=BindConfig(visibility_engine=engine))
+                 for engine in ("embree", "exact"))
+    np.testing.assert_array_equal(got, want, err_msg=path.name)
+
+
+def test_visibility_engine_is_checked():
+  with pytest.raises(InputError, match="visibility_engine must be"):
+    BindConfig(visibility_engine="optix")

@@ -211,6 +211,29 @@ def test_ray_engines_agree():
   np.testing.assert_allclose(a.lsd, b.lsd, atol=1e-4)
 
 
+@pytest.mark.skipif(not embree_available(), reason="embreex is not installed")
+@pytest.mark.parametrize("shift, size", [(0.0, 1.0), (250.0, 1e-3), (-3.0, 40.0)])
+def test_first_hits_are_trimeshs_embree_answers(shift, size):
+  """`ops.rays.RayScene` calls embreex itself (no trimesh import); trimesh's Embree intersector is
+  the reference: the same triangle for every ray, misses included, at any offset and scale,
+  with an unreferenced vertex far away and directions of any length."""
+  trimesh = pytest.importorskip("trimesh")
+  from trimesh.ray import ray_pyembree
+
+  from jaxskel.ops.rays import RayScene
+
+  v, f = _sphere(3)
+  v = np.concatenate([v * size + shift, [[shift + 50 * size, shift, shift]]])  # one unused
+  rng = np.random.default_rng(7)
+  o = rng.uniform(-1.5, 1.5, (4000, 3)) * size + shift
+  d = rng.normal(size=(4000, 3)) * rng.uniform(0.01, 5, (4000, 1))
+  want = ray_pyembree.RayMeshIntersector(trimesh.Trimesh(v, f, process=False)).intersects_first(
+      o, d)
+  got = RayScene(v, f).first_hits(o, d)
+  assert 500 < (want >= 0).sum() < 3900
+  np.testing.assert_array_equal(got, want)
+
+
 # ------------------------------------------------------------------------------------- density
 
 def test_density_matches_brute_force_kernel_sum():

@@ -7,7 +7,7 @@ the first-hit distances: the hits within one standard deviation of their median,
 Rays that hit nothing (open surfaces) are ignored; a sample none of whose rays hits has no
 diameter, and a voxel none of whose samples has one records 0.
 
-Ray engines: Embree through trimesh (``embreex`` installed) or the built-in caster, exact in
+Ray engines: Embree (``embreex`` installed) or the built-in caster, exact in
 float64: a voxel walk that tests, in every voxel whose cube may touch the surface, the ray's piece
 inside it against the triangles that may touch the cube (Möller-Trumbore), and skips empty space
 by sphere tracing on the distance field's guaranteed lower bound.
@@ -24,19 +24,11 @@ from jaxskel.features import geometry
 from jaxskel.features.sdf import DistanceField
 from jaxskel.features.surface import SurfaceSamples, choose_samples, voxel_mean
 from jaxskel.features.volume import FeatureConfig, Grid
+from jaxskel.ops.rays import RayScene, embree_available  # noqa: F401  (re-exported)
 
 GOLDEN_ANGLE = np.pi * (3 - np.sqrt(5))
 MIN_HIT_VOXELS = 0.01  # hits closer than this (coincident faces) are ignored
 CUBE_RADIUS = float(np.sqrt(3) / 2) + 1e-3  # margin for the float32 distance kernel
-
-
-def embree_available() -> bool:
-  try:
-    import embreex  # noqa: F401
-    from trimesh.ray import ray_pyembree  # noqa: F401
-  except Exception:  # ImportError, or a broken embreex build
-    return False
-  return True
 
 
 def cone_directions(normals_in: np.ndarray, *, rays: int, cone_angle_deg: float,
@@ -69,12 +61,7 @@ def robust_average(t: np.ndarray) -> np.ndarray:
 
 
 def _cast_embree(vertices, faces, origins, dirs):
-  import trimesh
-  from trimesh.ray import ray_pyembree
-
-  mesh = trimesh.Trimesh(vertices, faces, process=False)
-  caster = ray_pyembree.RayMeshIntersector(mesh)
-  tri = caster.intersects_first(origins, dirs)
+  tri = RayScene(vertices, faces).first_hits(origins, dirs)
   t = np.full(len(origins), np.inf)
   hit = tri >= 0
   if hit.any():
