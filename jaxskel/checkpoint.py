@@ -235,10 +235,12 @@ def load_params(directory: str | os.PathLike, abstract: Any | None = None) -> An
     if not os.path.isfile(os.path.join(directory, name)):
       raise InputError(given, f"incomplete parameter checkpoint (no {name})")
   try:
-    verify_store(directory)
+    # The tensorstore read fails plainly on a bad store; orbax's parallel restore needs the
+    # store verified first (`verify_store`).
     tree = _read_saved_arrays(directory) if abstract is None else None
     if tree is not None:
       return tree
+    verify_store(directory)
     with quiet(), _ocp().StandardCheckpointer() as ckptr:
       return ckptr.restore(directory, abstract)
   except MemoryError:
@@ -277,8 +279,9 @@ def _read_saved_arrays(directory: str) -> dict | None:
         return None
       spec = {"driver": "zarr", "kvstore": {**store, "path": ".".join(keys)}}
       pending.append((keys, ts.open(spec, open=True, read=True)))
+    reads = [(keys, opened.result().read()) for keys, opened in pending]  # all in flight
     tree: dict = {}
-    for keys, opened in pending:
+    for keys, read in reads:
       node = tree
       for k in keys[:-1]:
         node = node.setdefault(k, {})
@@ -286,7 +289,7 @@ def _read_saved_arrays(directory: str) -> dict | None:
           return None
       if keys[-1] in node:
         return None
-      node[keys[-1]] = np.asarray(opened.result().read().result())
+      node[keys[-1]] = np.asarray(read.result())
     return tree
   except Exception:  # anything unexpected: orbax reads it (and reports what is wrong)
     return None
