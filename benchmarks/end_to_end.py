@@ -64,6 +64,19 @@ def cpu_model() -> str:
   return f"{name}, {os.cpu_count()} logical CPUs"
 
 
+# Whether the timed processes may keep compiled modules (Python's default; this work area sets
+# PYTHONDONTWRITEBYTECODE=1, which makes every process compile jaxskel's sources again, ~0.1 s).
+BYTECODE_CACHE = True
+
+
+def environment() -> str:
+  """What besides the checkout sets the start-up time: the bytecode cache and the versions."""
+  from importlib import metadata
+
+  vers = ", ".join(f"{d} {metadata.version(d)}" for d in ("jax", "ml_dtypes", "numpy", "scipy"))
+  return f"bytecode cache {'on' if BYTECODE_CACHE else 'off'}; {vers}"
+
+
 def predict_command(mesh: Path, out: Path, model: str | None) -> list[str]:
   cmd = [sys.executable, "-m", "jaxskel", "predict", str(mesh), "-o", str(out), "--timings"]
   return cmd + (["--checkpoint", model] if model else [])
@@ -73,6 +86,8 @@ def run_once(mesh: Path, out: Path, cache: Path, model: str | None, root: Path =
   """One `jaxskel predict` process of the checkout at `root` (its working directory and only
   entry on PYTHONPATH, so it imports that checkout's package)."""
   env = {**os.environ, "JAXSKEL_CACHE": str(cache), "PYTHONPATH": str(root)}
+  if BYTECODE_CACHE:  # as on a user's machine: Python keeps compiled modules (__pycache__)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
   t0 = time.perf_counter()
   proc = subprocess.run(predict_command(mesh, out, model), capture_output=True, text=True,
                         env=env, cwd=root)
@@ -112,6 +127,7 @@ def ab(mesh: Path, label: str, args, tmp: Path) -> dict:
   same = len({r["sha256"] for rs in runs.values() for r in rs}) == 1
   print(f"\nmesh: {label}; CPU: {cpu_model()}; {args.runs} runs each, alternating, "
         "medians of the warm ones")
+  print(environment())
   print(f"A = {roots['A']}\nB = {roots['B']}\n")
   print(f"{'stage':<12} {'A s':>8} {'B s':>8} {'A/B':>7}")
   for k in med["A"]:
@@ -136,7 +152,12 @@ def main(argv=None):
   p.add_argument("--json", type=Path, default=None)
   p.add_argument("--ab", type=Path, default=None, metavar="OTHER_CHECKOUT",
                  help="also time this other checkout, runs alternating, and print the ratios")
+  p.add_argument("--no-bytecode-cache", action="store_true",
+                 help="keep PYTHONDONTWRITEBYTECODE from the environment (default: unset it, "
+                      "as a user's Python keeps compiled modules)")
   args = p.parse_args(argv)
+  global BYTECODE_CACHE
+  BYTECODE_CACHE = not args.no_bytecode_cache
   with tempfile.TemporaryDirectory() as tmp:
     tmp = Path(tmp)
     if args.faces:
@@ -169,7 +190,8 @@ def single(mesh: Path, label: str, args, tmp: Path) -> dict:
           + ", ".join(f"{k} {v:.2f}" for k, v in r["stages"].items()), flush=True)
   warm = runs[1:] or runs
   med = medians(warm)
-  print(f"\nmesh: {label}; CPU: {cpu_model()}; {len(runs)} runs, medians of the warm ones\n")
+  print(f"\nmesh: {label}; CPU: {cpu_model()}; {len(runs)} runs, medians of the warm ones")
+  print(environment() + "\n")
   print(f"{'stage':<12} {'seconds':>8}")
   for k, v in med.items():
     if k != "wall":
