@@ -139,7 +139,10 @@ class DataConfig:
   prefetch buffer.  train_split / val_split: split names.  val_limit: at most this many
   validation records per evaluation (None: all).  balance_power: each training record is
   drawn with weight (records sharing its skeleton template)^-power (0: uniform; 0.5 keeps a
-  33-character pack that reuses one rig from dominating an epoch).  dir_weights: the share
+  33-character pack that reuses one rig from dominating an epoch).  rig_size_power: each
+  training record's weight is also multiplied by (its joints)^-power (0: no change; > 0 draws
+  coarse rigs, such as the 4-7-joint head-body chains of game blobs, more often than 50-joint
+  humans).  dir_weights: the share
   of each dataset of ``dir`` in the training stream (empty: proportional to its size)."""
 
   dir: str = ""
@@ -154,13 +157,15 @@ class DataConfig:
   channels: tuple[int, ...] = (0, 1, 2, 3, 4)
   build_procedural: int = 0
   balance_power: float = 0.0
+  rig_size_power: float = 0.0
   dir_weights: tuple[float, ...] = ()
 
   def __post_init__(self):
     if not self.channels or any(not 0 <= c < 5 for c in self.channels):
       raise ValueError(f"channels {self.channels}: indices into (sdf, k1, k2, lsd, density)")
-    if not self.balance_power >= 0 or any(not w > 0 for w in self.dir_weights):
-      raise ValueError("balance_power must be >= 0 and dir_weights > 0")
+    if (not self.balance_power >= 0 or not self.rig_size_power >= 0
+        or any(not w > 0 for w in self.dir_weights)):
+      raise ValueError("balance_power and rig_size_power must be >= 0 and dir_weights > 0")
 
 
 @dataclasses.dataclass(frozen=True)

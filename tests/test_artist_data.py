@@ -209,6 +209,20 @@ def test_sampling_weights_balance_templates_and_datasets():
     train.sampling_weights(Both, train.DataConfig(dir_weights=(1.0,)))
 
 
+def test_rig_size_power_draws_coarse_rigs_more_often():
+  rows = ([{"template": "blob", "num_joints": 4}] * 2 + [{"template": "human", "num_joints": 50}]
+          + [{"template": "robot", "num_joints": 25}])
+  w = train.sampling_weights(_FakeSource(rows), train.DataConfig(rig_size_power=1.0))
+  assert w.sum() == pytest.approx(1.0)
+  assert w[0] == pytest.approx(w[1]) and w[0] / w[2] == pytest.approx(12.5)
+  assert w[3] / w[2] == pytest.approx(2.0)
+  both = train.sampling_weights(_FakeSource(rows), train.DataConfig(balance_power=1.0,
+                                                                   rig_size_power=1.0))
+  assert both[0] / both[2] == pytest.approx(12.5 / 2)  # the blob template's two records share
+  with pytest.raises(ValueError):
+    train.DataConfig(rig_size_power=-1.0)
+
+
 def test_folder_split_by_template_and_coarse_records(real_dev, tmp_path):
   """Demon and Squidle share one skeleton template (real-dev README): one identity, one
   split.  Built with coarse=1, training characters get coarsened records with fewer joints

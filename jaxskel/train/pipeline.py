@@ -99,9 +99,9 @@ def check_data(cfg: ExperimentConfig) -> None:
 
 def sampling_weights(source, cfg: DataConfig) -> np.ndarray | None:
   """Per-record draw weights of the training stream (None: uniform): template balancing
-  (``balance_power``) times the datasets' shares (``dir_weights``), each dataset's weights
-  summing to its share."""
-  if not cfg.balance_power and not cfg.dir_weights:
+  (``balance_power``) and rig size (``rig_size_power``: joints^-power) times the datasets'
+  shares (``dir_weights``), each dataset's weights summing to its share."""
+  if not cfg.balance_power and not cfg.dir_weights and not cfg.rig_size_power:
     return None
   parts = list(getattr(source, "sources", [source]))
   if cfg.dir_weights and len(cfg.dir_weights) != len(parts):
@@ -115,6 +115,10 @@ def sampling_weights(source, cfg: DataConfig) -> np.ndarray | None:
     for g in groups:
       counts[g] = counts.get(g, 0) + 1
     w = np.array([counts[g] ** -cfg.balance_power for g in groups], np.float64)
+    if cfg.rig_size_power:
+      joints = np.array([max(int(row.get("num_joints") or 1), 1) for row in part.index],
+                        np.float64)
+      w = w * joints ** -cfg.rig_size_power
     share = cfg.dir_weights[k] if cfg.dir_weights else len(part)
     out.append(w / w.sum() * share if len(w) else w)
   w = np.concatenate(out)
