@@ -13,7 +13,8 @@ user who calls `runtime.enable_compilation_cache()` gets both), the `flatbuffers
 inside another trace (`vmap`, `grad`, an outer `jit`), a wrapped function is exactly `jax.jit`.
 
 What a stored program is keyed by: the function's module and name, every source file of the
-package (any edit makes new programs), jax's and jaxlib's versions, the backend, the x64 flag,
+package (any edit makes new programs), jax's and jaxlib's versions, the backend, the jax options
+that change tracing (`TRACE_OPTIONS`: x64, the default matmul precision, ...),
 the static arguments' values and the other arguments' tree, shapes and dtypes.  A file that does
 not read back is exported again; a function `jax.export` cannot export runs as plain `jax.jit`.
 Files go to ``$JAXSKEL_CACHE/exported/<source hash>/`` (default ``~/.cache/jaxskel``), written
@@ -36,6 +37,10 @@ import numpy as np
 from jaxskel import runtime
 
 KEEP_VERSIONS = 4  # source versions (checkouts, edits) whose programs stay on disk
+# jax options that change what a function traces to: part of every program's key.
+TRACE_OPTIONS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_dtype_promotion",
+                 "jax_default_prng_impl", "jax_threefry_partitionable",
+                 "jax_numpy_rank_promotion")
 
 
 @functools.lru_cache(maxsize=1)
@@ -90,9 +95,10 @@ def program_key(fun: Callable, args: Sequence[Any], static: dict) -> str | None:
     return None
   import jaxlib
 
+  options = [str(getattr(jax.config, name, None)) for name in TRACE_OPTIONS]
   parts = (f"{fun.__module__}.{fun.__qualname__}", jax.__version__,
-           getattr(jaxlib, "__version__", "?"), jax.default_backend(),
-           str(jax.config.jax_enable_x64), repr(sorted(static.items())), str(tree), repr(specs))
+           getattr(jaxlib, "__version__", "?"), jax.default_backend(), *options,
+           repr(sorted(static.items())), str(tree), repr(specs))
   digest = hashlib.sha256("\n".join(parts).encode()).hexdigest()[:24]
   return f"{fun.__name__}-{digest}.bin"
 

@@ -111,6 +111,22 @@ def test_store_is_keyed_by_the_package_source(tmp_path):
   assert len(aot.source_hash()) == 16
 
 
+def test_the_key_holds_shapes_statics_and_tracing_options():
+  def f(x, *, k):
+    return x * k
+
+  x = np.ones((2, 3), np.float32)
+  base = aot.program_key(f, (x,), {"k": 2})
+  assert aot.program_key(f, (x,), {"k": 2}) == base
+  assert aot.program_key(f, (np.ones((3, 2), np.float32),), {"k": 2}) != base
+  assert aot.program_key(f, (x.astype(np.int32),), {"k": 2}) != base
+  assert aot.program_key(f, (x,), {"k": 3}) != base
+  assert aot.program_key(f, (x, x), {"k": 2}) != base
+  assert aot.program_key(f, (1.0,), {"k": 2}) is None  # a Python scalar: not keyed
+  with jax.default_matmul_precision("highest"):
+    assert aot.program_key(f, (x,), {"k": 2}) != base
+
+
 def test_prune_keeps_the_newest_source_versions(tmp_path):
   versions = tmp_path / "exported"
   for i in range(6):
