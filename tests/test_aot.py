@@ -231,3 +231,26 @@ def test_the_feature_and_network_programs_give_the_same_prediction(tmp_path):
   for other in outs[1:]:
     for key in ("joints", "parents", "jp", "bp", "channels"):
       np.testing.assert_array_equal(other[key], outs[0][key], err_msg=key)
+
+
+def test_an_unwritable_store_still_computes(tmp_path, monkeypatch):
+  """A cache folder that cannot be created (its parent is a file): the program runs, nothing is
+  written, no error."""
+  blocker = tmp_path / "not-a-folder"
+  blocker.write_text("x")
+  monkeypatch.setattr(aot, "store_dir", lambda: blocker / "programs")
+
+  @aot.jit
+  def f(x):
+    return x + 1
+
+  np.testing.assert_array_equal(np.asarray(f(np.zeros(3, np.float32))), [1.0, 1.0, 1.0])
+  np.testing.assert_array_equal(np.asarray(f(np.ones(3, np.float32))), [2.0, 2.0, 2.0])
+  assert blocker.read_text() == "x"
+
+
+def test_a_cache_root_that_is_a_file_runs_without_caches(tmp_path):
+  blocker = tmp_path / "cache"
+  blocker.write_text("x")
+  got = _child(tmp_path)  # JAXSKEL_CACHE=tmp_path/cache: a file, not a folder
+  assert got["out"] == _reference(4, 3) and got["store"] == "None"
