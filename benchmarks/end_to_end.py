@@ -64,17 +64,12 @@ def cpu_model() -> str:
   return f"{name}, {os.cpu_count()} logical CPUs"
 
 
-# Whether the timed processes may keep compiled modules (Python's default; this work area sets
-# PYTHONDONTWRITEBYTECODE=1, which makes every process compile jaxskel's sources again, ~0.1 s).
-BYTECODE_CACHE = True
-
-
-def environment() -> str:
+def environment(bytecode_cache: bool) -> str:
   """What besides the checkout sets the start-up time: the bytecode cache and the versions."""
   from importlib import metadata
 
   vers = ", ".join(f"{d} {metadata.version(d)}" for d in ("jax", "ml_dtypes", "numpy", "scipy"))
-  return f"bytecode cache {'on' if BYTECODE_CACHE else 'off'}; {vers}"
+  return f"bytecode cache {'on' if bytecode_cache else 'off'}; {vers}"
 
 
 def predict_command(mesh: Path, out: Path, model: str | None) -> list[str]:
@@ -82,11 +77,14 @@ def predict_command(mesh: Path, out: Path, model: str | None) -> list[str]:
   return cmd + (["--checkpoint", model] if model else [])
 
 
-def run_once(mesh: Path, out: Path, cache: Path, model: str | None, root: Path = ROOT) -> dict:
+def run_once(mesh: Path, out: Path, cache: Path, model: str | None, root: Path = ROOT, *,
+             bytecode_cache: bool = True) -> dict:
   """One `jaxskel predict` process of the checkout at `root` (its working directory and only
-  entry on PYTHONPATH, so it imports that checkout's package)."""
+  entry on PYTHONPATH, so it imports that checkout's package).  `bytecode_cache`: the process may
+  keep compiled modules, as a user's Python does (this work area sets PYTHONDONTWRITEBYTECODE=1,
+  which makes every process compile jaxskel's sources again, ~0.1 s)."""
   env = {**os.environ, "JAXSKEL_CACHE": str(cache), "PYTHONPATH": str(root)}
-  if BYTECODE_CACHE:  # as on a user's machine: Python keeps compiled modules (__pycache__)
+  if bytecode_cache:
     env.pop("PYTHONDONTWRITEBYTECODE", None)
   t0 = time.perf_counter()
   proc = subprocess.run(predict_command(mesh, out, model), capture_output=True, text=True,
@@ -118,7 +116,8 @@ def ab(mesh: Path, label: str, args, tmp: Path) -> dict:
   runs = {"A": [], "B": []}
   for i in range(args.runs):
     for side, root in roots.items():
-      r = run_once(mesh, tmp / f"{side}{i}.glb", tmp / f"cache{side}", args.model, root)
+      r = run_once(mesh, tmp / f"{side}{i}.glb", tmp / f"cache{side}", args.model, root,
+                   bytecode_cache=not args.no_bytecode_cache)
       runs[side].append(r)
       print(f"run {i + 1} {side} ({'cold' if i == 0 else 'warm'} cache): {r['wall_s']:.2f} s  "
             + ", ".join(f"{k} {v:.2f}" for k, v in r["stages"].items()), flush=True)
@@ -127,7 +126,7 @@ def ab(mesh: Path, label: str, args, tmp: Path) -> dict:
   same = len({r["sha256"] for rs in runs.values() for r in rs}) == 1
   print(f"\nmesh: {label}; CPU: {cpu_model()}; {args.runs} runs each, alternating, "
         "medians of the warm ones")
-  print(environment())
+  print(environment(not args.no_bytecode_cache))
   print(f"A = {roots['A']}\nB = {roots['B']}\n")
   print(f"{'stage':<12} {'A s':>8} {'B s':>8} {'A/B':>7}")
   for k in med["A"]:
@@ -156,8 +155,6 @@ def main(argv=None):
                  help="keep PYTHONDONTWRITEBYTECODE from the environment (default: unset it, "
                       "as a user's Python keeps compiled modules)")
   args = p.parse_args(argv)
-  global BYTECODE_CACHE
-  BYTECODE_CACHE = not args.no_bytecode_cache
   with tempfile.TemporaryDirectory() as tmp:
     tmp = Path(tmp)
     if args.faces:
@@ -184,14 +181,15 @@ def single(mesh: Path, label: str, args, tmp: Path) -> dict:
   runs = []
   for i in range(args.runs):
     out = tmp / f"out{i}.glb"
-    runs.append(run_once(mesh, out, tmp / "cache", args.model))
+    runs.append(run_once(mesh, out, tmp / "cache", args.model,
+                         bytecode_cache=not args.no_bytecode_cache))
     r = runs[-1]
     print(f"run {i + 1} ({'cold' if i == 0 else 'warm'} cache): {r['wall_s']:.2f} s  "
           + ", ".join(f"{k} {v:.2f}" for k, v in r["stages"].items()), flush=True)
   warm = runs[1:] or runs
   med = medians(warm)
   print(f"\nmesh: {label}; CPU: {cpu_model()}; {len(runs)} runs, medians of the warm ones")
-  print(environment() + "\n")
+  print(environment(not args.no_bytecode_cache) + "\n")
   print(f"{'stage':<12} {'seconds':>8}")
   for k, v in med.items():
     if k != "wall":

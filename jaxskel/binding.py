@@ -385,10 +385,11 @@ def _worker_threads() -> int:
 def _tester(v: np.ndarray, f: np.ndarray, diag: float, engine: str):
   from jaxskel.ops import rays
 
-  if engine == "embree" and not rays.embree_available():
+  available = rays.embree_available()
+  if engine == "embree" and not available:
     raise InputError(None, "visibility_engine='embree' needs the embreex package "
                      "(pip install embreex)")
-  if engine == "exact" or not rays.embree_available():
+  if engine == "exact" or not available:
     return _SegmentTester(v, f, diag)
   return _EmbreeTester(v, f, diag)
 
@@ -411,7 +412,9 @@ class _EmbreeTester:
 
     self.v = v
     self.scene = RayScene(v, f)
-    rim = _boundary_faces(f)
+    from jaxskel.features.geometry import edge_face_counts
+
+    rim = (edge_face_counts(f, len(v)).reshape(3, -1) == 1).any(0)  # a boundary edge
     self.rim = _SegmentTester(v, f[rim], diag) if rim.any() else None
 
   def blocked(self, vid: np.ndarray, target: np.ndarray, tol_abs: float) -> np.ndarray:
@@ -428,13 +431,6 @@ class _EmbreeTester:
       again = np.flatnonzero(~out)
       out[again] = self.rim.blocked(vid[again], target[again], tol_abs)
     return out
-
-
-def _boundary_faces(f: np.ndarray) -> np.ndarray:
-  """Which faces have an edge that no other face has."""
-  e = np.sort(np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=1).reshape(-1, 2), 1)
-  _, inverse, counts = np.unique(e, axis=0, return_inverse=True, return_counts=True)
-  return (counts[inverse.reshape(-1)] == 1).reshape(-1, 3).any(1)
 
 
 def _cross3(a, b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -35,6 +35,17 @@ def _edge_keys(pairs: np.ndarray, num_vertices: int) -> np.ndarray:
   return lo * num_vertices + hi
 
 
+def edge_face_counts(faces: np.ndarray, num_vertices: int) -> np.ndarray:
+  """For every half-edge, in the order of ``concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2,
+  0]]])`` (3F,), how many half-edges of the mesh lie on its undirected edge (1: a boundary
+  edge, 2: a manifold one)."""
+  f = np.asarray(faces, np.int64)
+  edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+  _, inv, counts = np.unique(_edge_keys(edges, num_vertices), return_inverse=True,
+                             return_counts=True)
+  return counts[inv.reshape(-1)]
+
+
 def face_components(faces: np.ndarray, num_vertices: int) -> np.ndarray:
   """Connected component of each face (faces that share a vertex are connected)."""
   f = np.asarray(faces, np.int64)
@@ -98,10 +109,8 @@ def orient_closed_components(vertices: np.ndarray, faces: np.ndarray) -> tuple[n
   f = np.asarray(faces, np.int64)
   comp = face_components(f, len(v))
   ncomp = int(comp.max()) + 1
-  edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
   ecomp = np.tile(comp, 3)
-  _, inv, counts = np.unique(_edge_keys(edges, len(v)), return_inverse=True, return_counts=True)
-  edge_ok = counts[inv.reshape(-1)] == 2
+  edge_ok = edge_face_counts(f, len(v)) == 2
   closed = np.bincount(ecomp, weights=~edge_ok, minlength=ncomp) == 0
   centre = v.mean(0)
   a, b, c = (v[f[:, i]] - centre for i in range(3))
