@@ -39,7 +39,7 @@ import warnings
 import numpy as np
 
 import jaxskel as jsk
-from jaxskel import baselines, inference, metrics, mst, tune
+from jaxskel import baselines, inference, metrics, mst, postprocess, tune
 
 COLUMNS = ("cd_joint", "cd_joint2bone", "mr_pred", "mr_ref", "cd_bone2bone", "iou",
            "precision", "recall")
@@ -241,8 +241,8 @@ def main(argv=None):
   p.add_argument("--data", action="append", required=True, help="LABEL=FOLDER (repeatable)")
   p.add_argument("--methods", default="model,euclidean-mst,geometric")
   p.add_argument("--limit", type=int, default=None, help="first N characters per folder")
-  p.add_argument("--control", type=float, default=None, help="granularity (default: the "
-                 "model's card, else 0.02)")
+  p.add_argument("--control", default=None, help="granularity, a number or 'auto' (default: "
+                 "the model's card, else 0.02)")
   p.add_argument("--granularity", default="0,0.01,0.02,0.05,0.1,0.2,0.4,0.7,1",
                  help="granularities of the joint-count curve")
   p.add_argument("--plot", default=None, help="write the granularity plot here (.png)")
@@ -278,7 +278,8 @@ def main(argv=None):
         sub = [r for r in rows if r["group"] == g]
         if sub:
           cat_table.append(_row(f"{label}: {g} ({len(sub)})", m, sub, None))
-  text = "\n".join(table) + f"\n\n(granularity {control:g}; model {path})\n"
+  text = "\n".join(table) + (f"\n\n(granularity {postprocess.format_control(control)}; "
+                              f"model {path})\n")
   text += "\nPer category (chain rigs: references whose bones form one path):\n\n"
   text += "\n".join(cat_table) + "\n"
   with open(os.path.join(args.out, "table.md"), "w") as f:

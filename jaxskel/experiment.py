@@ -42,6 +42,11 @@ class ModelConfig:
     initialised at zero, so a warm-started network starts out unchanged).  The paper's
     network sees the granularity only at the bottleneck; FiLM gives it a direct path to the
     fine levels where joints of thin parts appear or vanish.
+  control_auto: add the ``auto`` granularity: a negative control value asks the network for
+    the rig its training data gives such a shape, without a granularity.  Its control map is
+    the map at ``control_auto_ref`` plus a learned offset (zero-initialised, so a
+    warm-started network's ``auto`` starts out as ``control_auto_ref``); training teaches it
+    with ``train.auto_control_prob``.  Not with ``control_film``.
   in_channels: input channels (5: sdf, k1, k2, lsd, density; fewer for channel ablations).
   conv_impl: convolution formulation, see `jaxskel.model.conv3d` ("auto": "wide_out" on the CPU,
     "xla" (lax's own 3D conv, cuDNN on a GPU) elsewhere; every choice shares one parameter tree).
@@ -64,6 +69,8 @@ class ModelConfig:
   control_log_std: float = 1.0
   control_clip: float = 3.0
   control_film: bool = False
+  control_auto: bool = False
+  control_auto_ref: float = 0.02
   in_channels: int = 5
   conv_impl: str = "auto"
   dtype: str = "float32"
@@ -85,6 +92,10 @@ class ModelConfig:
       raise ValueError(f"control_encoding {self.control_encoding!r}: use 'raw' or 'log'")
     if not self.control_log_std > 0 or not self.control_clip > 0:
       raise ValueError("control_log_std and control_clip must be > 0")
+    if self.control_auto and (self.control_film or not self.use_control):
+      raise ValueError("control_auto needs use_control and does not work with control_film")
+    if not 0 <= self.control_auto_ref <= 1:
+      raise ValueError(f"control_auto_ref {self.control_auto_ref} outside [0, 1]")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -201,6 +212,10 @@ class TrainConfig:
   parameters and batch statistics start a new run (fresh optimizer, step 0; warm start).
   resume_from: a checkpoints folder to resume from when the workdir has none (a run carried
   across machines in the repository: params, batch statistics and optimizer state).
+  auto_control_prob: probability that a training example that is not a coarsened copy is
+    shown with the ``auto`` granularity (``model.control_auto``) instead of its own, so that
+    ``auto`` learns the artists' rig of each shape (drawn in the step from
+    ``fold_in(fold_in(key(seed), step), 1)``).
   stop_after_minutes: end the run cleanly, with a checkpoint, after this much wall time (0:
   off); the schedule still runs to ``steps``, and rerunning the command goes on."""
 
@@ -214,8 +229,11 @@ class TrainConfig:
   init_from: str = ""
   resume_from: str = ""
   stop_after_minutes: float = 0.0
+  auto_control_prob: float = 0.0
 
   def __post_init__(self):
+    if not 0 <= self.auto_control_prob <= 1:
+      raise ValueError(f"auto_control_prob {self.auto_control_prob} outside [0, 1]")
     if not self.stop_after_minutes >= 0:
       raise ValueError(f"stop_after_minutes {self.stop_after_minutes} < 0")
     if self.val_skeletons < 0:
@@ -243,3 +261,5 @@ class ExperimentConfig:
       raise ValueError(f"model.in_channels {self.model.in_channels} differs from the {n} "
                        f"data.channels {tuple(self.data.channels)}: set "
                        f"model.in_channels={n} too")
+    if self.train.auto_control_prob > 0 and not self.model.control_auto:
+      raise ValueError("train.auto_control_prob needs model.control_auto=True")

@@ -18,7 +18,7 @@ import jax
 import numpy as np
 
 from jaxskel import aot
-from jaxskel import symmetry
+from jaxskel import postprocess, symmetry
 from jaxskel.errors import InputError, JaxskelError
 from jaxskel.experiment import ModelConfig
 from jaxskel.io.meshes import Mesh
@@ -39,10 +39,11 @@ class LoadedModel:
   card: dict = dataclasses.field(default_factory=dict)
 
   @property
-  def default_control(self) -> float | None:
-    """The granularity the model's card recommends (set by tuning), if any."""
+  def default_control(self) -> float | str | None:
+    """The granularity the model's card recommends (set by tuning; ``"auto"`` for a model
+    trained with ``model.control_auto``), if any."""
     c = self.card.get("default_control")
-    return None if c is None else float(c)
+    return None if c is None else postprocess.check_control(c)
 
   @property
   def grid(self) -> int:
@@ -63,7 +64,7 @@ class Prediction:
   bone_prob: np.ndarray
   volume: Any  # FeatureVolume
   plane: symmetry.Plane | None
-  control: float
+  control: float | str
   encoded: Any = None
   symmetry_checked: bool = False
   timings: dict = dataclasses.field(default_factory=dict)
@@ -248,14 +249,26 @@ def encode(model: LoadedModel, volume) -> Any:
                        model.batch_stats, x)
 
 
-def probability_maps(model: LoadedModel, volume, control: float, *, encoded: Any = None
+def network_control(model: LoadedModel, control) -> float:
+  """The network's input for granularity `control` (a number in [0, 1] or ``"auto"``, which
+  only models trained with ``model.control_auto`` have)."""
+  c = postprocess.check_control(control)
+  if c == postprocess.AUTO_CONTROL and not model.cfg.control_auto:
+    raise JaxskelError("granularity 'auto': this model was trained without it "
+                       "(model.control_auto); give a number in [0, 1]")
+  return postprocess.control_input(c)
+
+
+def probability_maps(model: LoadedModel, volume, control: float | str, *, encoded: Any = None
                      ) -> tuple[np.ndarray, np.ndarray]:
   """(joint, bone) probability maps, G³ each, of the last module for granularity `control`
-  (no symmetry averaging).  `encoded` (from `encode`) skips the granularity-independent part."""
+  (a number in [0, 1] or ``"auto"``; no symmetry averaging).  `encoded` (from `encode`) skips
+  the granularity-independent part."""
+  value = network_control(model, control)
   if encoded is None:
     encoded = encode(model, volume)
   jp, bp = _checked_call(model, functools.partial(_decode, cfg=model.cfg), model.params,
-                         model.batch_stats, encoded, np.asarray([control], np.float32))
+                         model.batch_stats, encoded, np.asarray([value], np.float32))
   return np.asarray(jp), np.asarray(bp)
 
 
@@ -272,14 +285,14 @@ def model_config(model: LoadedModel) -> PredictConfig:
   return cfg
 
 
-def predict(mesh: Mesh, *, model: LoadedModel, control: float | None = None,
+def predict(mesh: Mesh, *, model: LoadedModel, control: float | str | None = None,
             cfg: PredictConfig | None = None, volume=None,
             reuse: Prediction | None = None, path: str | None = None,
             welded: bool = False) -> Prediction:
   """Predicts the skeleton of `mesh` (any coordinates; the result is in the same ones).
 
   `volume`: precomputed features (`jaxskel.features.extract` at the model's grid).
-  `control`: the granularity in [0, 1] (None: ``cfg.control``).  `cfg`: None takes the
+  `control`: the granularity in [0, 1], or ``"auto"`` (None: ``cfg.control``).  `cfg`: None takes the
   model's tuned post-processing (`model_config`).  `reuse`: a previous prediction of the same
   mesh with the same model: its features, symmetry plane and encoder activations are reused,
   so a new `control` reruns only the bottleneck, the decoders, soft-NMS and the MST.
@@ -310,9 +323,8 @@ def predict(mesh: Mesh, *, model: LoadedModel, control: float | None = None,
     lap("features")
   if volume.resolution != model.grid:
     raise JaxskelError(f"feature grid {volume.resolution} differs from the model's {model.grid}")
-  c = float(cfg.control if control is None else control)
-  if not 0.0 <= c <= 1.0:
-    raise JaxskelError(f"granularity {c} outside [0, 1]")
+  c = postprocess.check_control(cfg.control if control is None else control)
+  network_control(model, c)
   if encoded is None:
     encoded = jax.block_until_ready(encode(model, volume))
     lap("encoder")

@@ -230,18 +230,26 @@ class Hourglass(_Ctx):
     return nn.relu(self.bn(train, name=f"BatchNorm_{k}")(x))
 
   def control_map(self, control, spatial):
-    c = encode_control(control, cfg=self.cfg).reshape(-1, 1)
-    f = self.cfg.control_features
-    if self.cfg.control == "dense":
-      m = nn.Dense(int(np.prod(spatial)) * f, name="control_dense")(c)
+    cfg = self.cfg
+    g = jnp.asarray(control, jnp.float32).reshape(-1)
+    c = encode_control(g, cfg=cfg).reshape(-1, 1)
+    f = cfg.control_features
+    n = int(np.prod(spatial)) * f if cfg.control == "dense" else f
+    dense = nn.Dense(n, name="control_dense")
+    m = dense(c)
+    if cfg.control_auto:  # a negative granularity: the map at control_auto_ref + a learned offset
+      ref = encode_control(jnp.full((1, 1), cfg.control_auto_ref), cfg=cfg)
+      auto = dense(ref) + self.param("control_auto", nn.initializers.zeros, (n,), jnp.float32)
+      m = jnp.where((g < 0)[:, None], auto, m)
+    if cfg.control == "dense":
       return m.reshape(-1, *spatial, f)
-    v = nn.Dense(f, name="control_dense")(c)
-    return jnp.broadcast_to(v[:, None, None, None, :], (c.shape[0], *spatial, f))
+    return jnp.broadcast_to(m[:, None, None, None, :], (c.shape[0], *spatial, f))
 
 
 def encode_control(control, *, cfg: ModelConfig):
   """The granularity as the network sees it (``cfg.control_encoding``): a pure function of the
-  value, so training and inference always agree."""
+  value, so training and inference always agree.  (A negative value, ``auto`` with
+  ``cfg.control_auto``, is replaced by its learned map in `Hourglass.control_map`.)"""
   c = jnp.asarray(control, jnp.float32)
   if cfg.control_encoding == "raw":
     return c

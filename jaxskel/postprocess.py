@@ -8,7 +8,10 @@ that prediction, tuning and the training run's validation skeletons compute the 
 * `voxel_skeleton`: soft-NMS on the masked joint map, mirror pairing of the joints across the
   plane (`pair_mirrored`), then the minimum spanning tree over the bone map, all in voxel
   coordinates; an empty joint map gives one joint at the centroid and a `PredictionWarning`;
-* `skeleton_from_maps`: the same in the input mesh's coordinates, as a named `Skeleton`.
+* `skeleton_from_maps`: the same in the input mesh's coordinates, as a named `Skeleton`;
+* `check_control` / `control_input` / `format_control`: a granularity as users give it (a
+  number in [0, 1] or ``"auto"``, the network's own choice for the shape) and as the network
+  takes it (``auto`` is −1).
 
     jp, bp = symmetrize_maps(jp, bp, plane=plane, volume=volume)
     sk = skeleton_from_maps(jp, bp, volume, centroid_input=mesh.vertices.mean(0), plane=plane)
@@ -22,10 +25,44 @@ import warnings
 import numpy as np
 
 from jaxskel import mst, nms, symmetry
+from jaxskel.errors import JaxskelError
 from jaxskel.io.rig import Skeleton
 
 DEFAULT_CONTROL = 0.02
 MIRROR_TOLERANCE = 1.5
+AUTO_CONTROL = "auto"
+
+
+def check_control(value) -> float | str:
+  """A granularity as the API takes it: a number in [0, 1] (a string such as "0.05" too) or
+  ``"auto"`` (the rig the network's training data gives such a shape; models trained with
+  ``model.control_auto``).  Anything else is a `JaxskelError`."""
+  if isinstance(value, str):
+    text = value.strip().lower()
+    if text == AUTO_CONTROL:
+      return AUTO_CONTROL
+    try:
+      value = float(text)
+    except ValueError:
+      raise JaxskelError(f"granularity {value!r}: a number in [0, 1] or 'auto'") from None
+  try:
+    c = float(value)
+  except (TypeError, ValueError):
+    raise JaxskelError(f"granularity {value!r}: a number in [0, 1] or 'auto'") from None
+  if not 0.0 <= c <= 1.0:
+    raise JaxskelError(f"granularity {c} outside [0, 1]")
+  return c
+
+
+def control_input(value) -> float:
+  """The value the network takes for a granularity: the number, or −1 for ``auto``."""
+  c = check_control(value)
+  return -1.0 if c == AUTO_CONTROL else c
+
+
+def format_control(value) -> str:
+  c = check_control(value)
+  return c if isinstance(c, str) else f"{c:g}"
 
 
 class PredictionWarning(UserWarning):
@@ -35,10 +72,11 @@ class PredictionWarning(UserWarning):
 
 @dataclasses.dataclass(frozen=True)
 class PredictConfig:
-  """control: default granularity (the paper: 0.02).  use_symmetry: average the maps across a
+  """control: default granularity (the paper: 0.02; ``"auto"`` for models trained with
+  ``model.control_auto``).  use_symmetry: average the maps across a
   detected bilateral plane.  mirror_tolerance: voxels within which reflected joints pair up."""
 
-  control: float = DEFAULT_CONTROL
+  control: float | str = DEFAULT_CONTROL
   use_symmetry: bool = True
   nms: nms.NMSConfig = nms.NMSConfig()
   mst: mst.MSTConfig = mst.MSTConfig()

@@ -39,18 +39,22 @@ class TuneGrid:
 
   sigmas: tuple[float, ...] = (2.5, 3.5, 4.5, 6.0)
   thresholds: tuple[float, ...] = (0.005, 0.013, 0.03, 0.06)
-  controls: tuple[float, ...] = (0.0, 0.02, 0.05, 0.1)
+  controls: tuple[float | str, ...] = (0.0, 0.02, 0.05, 0.1)  # "auto" too (model.control_auto)
   bandwidths: tuple[float, ...] = (10.0,)
 
   def __post_init__(self):
     for name in ("sigmas", "thresholds", "controls", "bandwidths"):
-      values = getattr(self, name)
-      if not values:
+      if not getattr(self, name):
         raise JaxskelError(f"tune: no {name} to try")
+    for name in ("sigmas", "thresholds", "bandwidths"):
+      values = getattr(self, name)
       if any(not np.isfinite(v) or v < 0 for v in values):
         raise JaxskelError(f"tune: {name} must be finite and ≥ 0, got {values}")
-    if any(not 0 <= c <= 1 for c in self.controls):
-      raise JaxskelError(f"tune: granularities must lie in [0, 1], got {self.controls}")
+    try:
+      object.__setattr__(self, "controls",
+                         tuple(postprocess.check_control(c) for c in self.controls))
+    except JaxskelError as e:
+      raise JaxskelError(f"tune: {e} (granularities: numbers in [0, 1] or 'auto')") from None
     if any(s <= 0 for s in self.sigmas) or any(b <= 0 for b in self.bandwidths):
       raise JaxskelError("tune: σ and bandwidths must be > 0")
 

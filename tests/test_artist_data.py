@@ -250,6 +250,11 @@ def test_folder_split_by_template_and_coarse_records(real_dev, tmp_path):
     assert coarse[0]["granularity"] >= orig["granularity"]
     assert all(r["template"] == dataset.template_of(
         rig_lib.read_rig_info(src / f"{name}_rig.txt").skeleton.names) for r in rs)
+  from jaxskel.data.reader import SkeletonSource
+
+  source = SkeletonSource(tmp_path / "ds", "train")  # each example says whether it is coarse
+  assert [bool(source[i]["coarse"]) for i in range(len(source))] == [
+      r["kind"] == "coarse" for r in rows]
   marker = __import__("json").load(open(tmp_path / "ds" / "items" / "Demon.json"))
   rec = marker["records"][1]
   assert rec["granularity"] >= rec["params"]["tau"]

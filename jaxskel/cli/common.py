@@ -193,6 +193,21 @@ def floats(text: str) -> tuple[float, ...]:
     raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
 
 
+def control(text: str) -> float | str:
+  """argparse type: a granularity, a number or ``auto`` (the library checks the range)."""
+  if text.strip().lower() == "auto":
+    return "auto"
+  try:
+    return float(text)
+  except ValueError:
+    raise argparse.ArgumentTypeError(f"expected a number in [0, 1] or 'auto', got {text!r}")
+
+
+def controls(text: str) -> tuple[float | str, ...]:
+  """argparse type: comma-separated granularities (numbers or ``auto``)."""
+  return tuple(control(v) for v in text.split(",") if v.strip())
+
+
 def fractions(text: str) -> tuple[float, float, float]:
   """argparse type: three non-negative fractions TRAIN,VAL,TEST with a positive sum."""
   try:

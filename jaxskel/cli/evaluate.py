@@ -7,6 +7,8 @@ from __future__ import annotations
 import os
 from typing import Callable
 
+from jaxskel.cli.common import control as control_type
+from jaxskel.cli.common import controls as controls_type
 from jaxskel.cli.common import (check_out, distinct_outputs, floats, load_cfg, load_mesh,
                                 warn_as_lines, warn_features, working_on)
 from jaxskel.errors import InputError, JaxskelError
@@ -164,7 +166,8 @@ def cmd_tune(args) -> int:
   print(tune.write_table(rows, args.output), end="")
   best = tune.best_row(rows, metric=args.metric)
   print(f"best {args.metric}: {best[args.metric]:.3f} at "
-        + ", ".join(f"{k} {best[k]:g}" for k in tune.KEYS)
+        + ", ".join(f"{k} {best[k] if isinstance(best[k], str) else f'{best[k]:g}'}"
+                    for k in tune.KEYS)
         + f" ({best['joints']:.1f} joints on average); wrote {args.output}")
   return 0
 
@@ -181,7 +184,8 @@ def add_evaluate(sub, common) -> None:
   g.add_argument("--pred", help="folder of NAME.json predictions")
   g.add_argument("--baseline", choices=("geometric",), help="a learning-free baseline: "
                  "'geometric' (mesh-contraction curve skeleton made a tree, jaxskel.baselines)")
-  p.add_argument("--control", type=float, default=None)
+  p.add_argument("--control", type=control_type, default=None, help="with --checkpoint: the "
+                 "granularity, a number in [0, 1] or 'auto' (default: the model's tuned value)")
   p.add_argument("--mst-cost", choices=("bone", "euclidean"), default=None,
                  help="with --checkpoint: the MST edge cost, bone (-sum log P_bone, the paper; "
                  "default) or euclidean (the supplementary ablation)")
@@ -210,8 +214,8 @@ def add_tune(sub, common) -> None:
                  help="soft-NMS σ values in voxels, comma-separated (default 2.5,3.5,4.5,6)")
   p.add_argument("--thresholds", type=floats, default=None,
                  help="soft-NMS stop thresholds (default 0.005,0.013,0.03,0.06)")
-  p.add_argument("--controls", type=floats, default=None,
-                 help="granularities in [0, 1] (default 0,0.02,0.05,0.1)")
+  p.add_argument("--controls", type=controls_type, default=None,
+                 help="granularities in [0, 1] or 'auto' (default 0,0.02,0.05,0.1)")
   p.add_argument("--bandwidths", type=floats, default=None,
                  help="vertex-density bandwidths in mean edge lengths; each recomputes the "
                  "features (default 10, the paper's)")

@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 
+from jaxskel.cli.common import control as control_type
 from jaxskel.cli.common import (OUT_OF_MEMORY, WarningLines, check_out, distinct_outputs,
                                 internal_error, load_mesh, out_of_memory, warn_features,
                                 working_on)
@@ -165,7 +166,8 @@ def _predict_to(path: str, out: str, volumes: str | None, model, opts, t_model: 
   if volumes:
     save_prediction_volumes(volumes, result)
   sk = result.skeleton
-  line = (f"{path}: {sk.num_joints} joints (granularity {result.control:g}"
+  c = result.control
+  line = (f"{path}: {sk.num_joints} joints (granularity {c if isinstance(c, str) else f'{c:g}'}"
           f"{', symmetric' if result.plane is not None else ''}) -> {out}")
   return sk.num_joints, line, timings
 
@@ -393,8 +395,9 @@ def add_predict(sub, common) -> None:
                  "(a folder for a batch)")
   p.add_argument("--checkpoint", default=None, help="a training workdir, its checkpoints folder "
                  "or an exported model (default: the model shipped with jaxskel)")
-  p.add_argument("--control", type=float, default=None, help="granularity in [0, 1] (default "
-                 "0.02): larger values give coarser skeletons")
+  p.add_argument("--control", type=control_type, default=None, help="granularity in [0, 1]: "
+                 "larger values give coarser skeletons; 'auto': the rig the model's training "
+                 "data gives such a shape (default: the model's tuned value)")
   p.add_argument("--format", default="glb", help="output format of a batch "
                  "(glb, json, txt, bvh)")
   p.add_argument("--save-volumes", default=None, metavar="X.npz", help="also keep the joint "

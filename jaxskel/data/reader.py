@@ -16,7 +16,8 @@ from jaxskel.io import atomic
 class SkeletonSource:
   """A grain random-access source over one split's shards: ``source[i]`` is a dict of arrays
   (decoded record, joints padded to ``max_joints``: ``joints``, ``joint_valid``, ``parents``,
-  ``mirror``), ready for `jaxskel.targets` and the model."""
+  ``mirror``; ``coarse``: the record is a coarsened-rig copy, from the split's index), ready
+  for `jaxskel.targets` and the model."""
 
   def __init__(self, directory: str | os.PathLike, split: str, *, max_joints: int = 192):
     import grain
@@ -60,7 +61,10 @@ class SkeletonSource:
   def __getitem__(self, i: int) -> dict[str, np.ndarray]:
     rec = decode_record(self._source[int(i)],
                         where=f"{self.directory} ({self.split} record {int(i)})")
-    return pad_record(rec, self.max_joints)
+    out = pad_record(rec, self.max_joints)
+    row = self.index[int(i)] if int(i) < len(self.index) else {}
+    out["coarse"] = np.bool_(row.get("kind") == "coarse")
+    return out
 
   def __repr__(self):
     return f"SkeletonSource({self.directory!r}, {self.split!r}, {len(self)} records)"

@@ -87,9 +87,24 @@ def targets_of(batch: dict, *, cfg: ExperimentConfig):
   return batch_targets(batch, grid=cfg.model.grid, cfg=cfg.targets)
 
 
+def auto_controls(granularity, coarse, rng, *, p: float):
+  """The batch's granularities with each example that is not a coarsened copy replaced, with
+  probability `p`, by the ``auto`` token (−1; `jaxskel.model` ``control_auto``)."""
+  if p <= 0:
+    return granularity
+  drop = jax.random.bernoulli(rng, p, granularity.shape)
+  if coarse is not None:
+    drop = drop & ~coarse
+  return jnp.where(drop, jnp.asarray(-1.0, granularity.dtype), granularity)
+
+
 def loss_fn(params, batch_stats, batch, rng, *, cfg: ExperimentConfig, train: bool):
   jt, bt = targets_of(batch, cfg=cfg)
-  outputs, new_stats = model.apply(params, batch_stats, batch["volume"], batch["granularity"],
+  control = batch["granularity"]
+  if train and cfg.train.auto_control_prob > 0:
+    control = auto_controls(control, batch.get("coarse"), jax.random.fold_in(rng, 1),
+                            p=cfg.train.auto_control_prob)
+  outputs, new_stats = model.apply(params, batch_stats, batch["volume"], control,
                                    train=train, rng=rng, cfg=cfg.model)
   loss, parts = losses.batch_loss(outputs, jt, bt, batch["mask"], cfg=cfg.loss)
   return loss, (new_stats, parts)
