@@ -4,7 +4,8 @@ The public API, for scripts and notebooks (``import jaxskel as jsk``)::
 
     mesh = jsk.load_mesh("character.glb")                  # Mesh(vertices, faces)
     model = jsk.load_model(jsk.default_model_path())       # the shipped model (or a workdir)
-    pred = jsk.predict(mesh, model=model, control=0.02)    # skeleton in the mesh's coordinates
+    pred = jsk.predict(mesh, model=model)                  # skeleton in the mesh's coordinates,
+                                                           # at the model's granularity ("auto")
     pred2 = jsk.predict(mesh, model=model, control=0.1, reuse=pred)   # reruns only what the
                                                            # granularity changes
     jsk.save_skeleton(pred.skeleton, "out.glb", mesh=mesh) # .glb / .json / .bvh / .txt
