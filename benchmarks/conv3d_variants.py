@@ -36,7 +36,7 @@ import jax.numpy as jnp  # noqa: E402
 
 import jaxskel.ops.conv3d as ops  # noqa: E402
 
-VARIANTS = ("auto", "xla", "slices", "slices_cat", "slices_out", "wide_out", "im2col")
+VARIANTS = ("auto", "xla", "slices", "slices_cat", "slices_out", "wide_out", "im2col", "wide_mix")
 
 
 def conv3d(x, kernel, *, stride: int = 1, padding: str = "SAME", impl: str = "xla",
@@ -48,8 +48,8 @@ def conv3d(x, kernel, *, stride: int = 1, padding: str = "SAME", impl: str = "xl
   if impl not in VARIANTS:
     raise ValueError(f"unknown conv impl {impl!r}")
   pet = dict(preferred_element_type=preferred_element_type)
-  if impl == "xla":
-    return ops.xla_conv3d(x, kernel, stride=stride, padding=padding, **pet)
+  if impl in ("xla", "wide_mix"):
+    return ops.conv3d(x, kernel, stride=stride, padding=padding, impl=impl, **pet)
   y = ops.matmul_conv3d(x, kernel, stride=stride, **pet)
   if y is not None:
     return y

@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 
 # The convolution formulations `ModelConfig.conv_impl` accepts (`jaxskel.model.conv3d`).
-CONV_IMPLS = ("auto", "xla", "wide_out")
+CONV_IMPLS = ("auto", "xla", "wide_out", "wide_mix")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,8 +48,9 @@ class ModelConfig:
     warm-started network's ``auto`` starts out as ``control_auto_ref``); training teaches it
     with ``train.auto_control_prob``.  Not with ``control_film``.
   in_channels: input channels (5: sdf, k1, k2, lsd, density; fewer for channel ablations).
-  conv_impl: convolution formulation, see `jaxskel.model.conv3d` ("auto": "wide_out" on the CPU,
-    "xla" (lax's own 3D conv, cuDNN on a GPU) elsewhere; every choice shares one parameter tree).
+  conv_impl: convolution formulation, see `jaxskel.model.conv3d` ("auto": "wide_mix" on the CPU,
+    "xla" (lax's own 3D conv, cuDNN on a GPU) elsewhere; "wide_out" and "wide_mix" share their
+    forward pass; every choice shares one parameter tree).
   dtype: computation dtype ("float32" or "bfloat16"); parameters stay float32.
   bn_momentum / bn_epsilon: BatchNorm running-average momentum and epsilon.
   """

@@ -58,7 +58,7 @@ def test_conv_gradients_match_xla(impl, k, stride, n, rng):
                                atol=1e-4 * float(np.max(np.abs(np.asarray(a)))))
 
 
-@pytest.mark.parametrize("impl", ["wide_out"])
+@pytest.mark.parametrize("impl", ["wide_out", "wide_mix"])
 @pytest.mark.parametrize("k", [2, 3, 5])
 def test_conv_formulations_on_a_box_grid(impl, k, rng):
   """x, y and z of different sizes (the wide_out image mixes y and z: a transposed reshape
@@ -109,12 +109,31 @@ def test_bfloat16_conv_accumulates_in_float32(rng):
   x = jnp.asarray(rng.normal(size=(1, 8, 8, 8, 8)), jnp.float32)
   w = jnp.asarray(rng.normal(size=(3, 3, 3, 8, 8)) * 0.1, jnp.float32)
   ref = np.asarray(model.conv3d(x, w, impl="xla"))
-  for impl in ("xla", "wide_out"):
+  for impl in ("xla", "wide_out", "wide_mix"):
     got = model.conv3d(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16), impl=impl,
                        preferred_element_type=jnp.float32)
     assert got.dtype == jnp.float32
     # bf16 inputs (8-bit mantissa): relative error of the sum ~ 2^-8.
     assert float(np.max(np.abs(np.asarray(got) - ref)) / np.max(np.abs(ref))) < 2e-2
+
+
+def test_wide_mix_is_wide_out_forward_with_the_dilated_gradients(rng):
+  """"wide_mix" computes wide_out's forward pass bit for bit (inference does not change) and
+  the gradients of the dilated formulation, which agree with lax's own (box grid, bf16 too)."""
+  from jaxskel.ops import conv3d as ops
+  x = jnp.asarray(rng.normal(size=(2, 5, 6, 7, 3)), jnp.float32)
+  w = jnp.asarray(rng.normal(size=(3, 3, 3, 3, 4)), jnp.float32)
+  np.testing.assert_array_equal(np.asarray(model.conv3d(x, w, impl="wide_mix")),
+                                np.asarray(model.conv3d(x, w, impl="wide_out")))
+  pads = ops.conv_pads(x.shape, w.shape, 1, "SAME")
+  f = lambda conv: jax.grad(lambda x, w: jnp.sum(jnp.sin(conv(x, w))), argnums=(0, 1))(x, w)
+  mixed = f(lambda x, w: model.conv3d(x, w, impl="wide_mix"))
+  dilated = f(lambda x, w: ops.wide_dil_conv3d(x, w, pads))
+  for a, b in zip(mixed, dilated):  # (the cotangents differ in the last bits of the forward)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5,
+                               atol=1e-5 * float(np.max(np.abs(np.asarray(b)))))
+  np.testing.assert_allclose(np.asarray(ops.wide_dil_conv3d(x, w, pads)),
+                             np.asarray(model.conv3d(x, w, impl="xla")), rtol=1e-4, atol=1e-4)
 
 
 def test_auto_impl_per_backend(monkeypatch):

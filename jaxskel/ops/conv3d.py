@@ -1,4 +1,4 @@
-"""The hourglass's 3D convolution (channels-last), in the two formulations a config can choose.
+"""The hourglass's 3D convolution (channels-last), in the formulations a config can choose.
 
     "xla":      lax.conv_general_dilated on the 5-D tensors (cuDNN on a GPU).
     "wide_out": the volume as one x × (y·z) image: a (kx, kz) 2D convolution with the ky taps
@@ -6,9 +6,14 @@
                 CPU default: its wide rows let YNNPACK use every core).  It also turns a kernel
                 equal to its stride (the 2³/2 convolutions) into a space-to-depth reshape + one
                 matrix multiply and a 1³ kernel into a matrix multiply (`matmul_conv3d`).
+    "wide_mix": "wide_out"'s forward pass with the gradients XLA derives for the dilated
+                formulation (`wide_dil_conv3d`: a (kx, ky) 2D convolution with column dilation
+                Z' over the same image, the kz z-taps as contiguous windows on the input
+                channels), cheaper than "wide_out"'s own backward (`wide_mix_conv3d`; the CPU
+                default since session 9: the same forward, so inference is unchanged).
     "auto":     per backend (`AUTO_IMPL`; "xla" off the CPU).
 
-Both compute the same function from the same kernel; the network's parameter tree does not
+All compute the same function from the same kernel; the network's parameter tree does not
 depend on the choice.  The other formulations measured on the way (slices, slices_cat,
 slices_out, im2col) are in benchmarks/conv3d_variants.py, which builds on the helpers here.
 """
@@ -23,8 +28,10 @@ import jax.numpy as jnp
 Array = jax.Array
 
 # What "auto" resolves to, per JAX backend (see BUILD_NOTES.md, "CPU speed"): on a GPU/TPU the
-# plain convolution goes to cuDNN / the TPU's conv unit, which no reformulation beats.
-AUTO_IMPL = {"cpu": "wide_out"}
+# plain convolution goes to cuDNN / the TPU's conv unit, which no reformulation beats.  On the
+# CPU "wide_mix" (wide_out's forward, the dilated formulation's gradients): the cpu preset's
+# training step 1.22x c8577a3's examples/s where wide_out gave 0.98x (docs/LOG.md, session 9).
+AUTO_IMPL = {"cpu": "wide_mix"}
 
 # See `wide_out_conv3d`.  Input channels are zero-padded to a multiple of CIN_MULTIPLE: YNNPACK's
 # 10-channel convolution (the module inputs, stem features + the two probability maps) took
@@ -51,15 +58,17 @@ def conv3d(x: Array, kernel: Array, *, stride: int = 1, padding: str = "SAME",
   network has none).  preferred_element_type: accumulation dtype (float32 for bfloat16 inputs).
   """
   impl = resolve_impl(impl)
-  if impl not in ("xla", "wide_out"):
-    raise ValueError(f"unknown conv impl {impl!r}: use 'xla', 'wide_out' or 'auto'")
-  if impl == "wide_out":
+  if impl not in ("xla", "wide_out", "wide_mix"):
+    raise ValueError(f"unknown conv impl {impl!r}: use 'xla', 'wide_out', 'wide_mix' or 'auto'")
+  if impl in ("wide_out", "wide_mix"):
     y = matmul_conv3d(x, kernel, stride=stride, preferred_element_type=preferred_element_type)
     if y is not None:
       return y
     if stride == 1:
-      return wide_out_conv3d(x, kernel, conv_pads(x.shape, kernel.shape, stride, padding),
-                             preferred_element_type)
+      pads = conv_pads(x.shape, kernel.shape, stride, padding)
+      if impl == "wide_mix":
+        return wide_mix_conv3d(x, kernel, tuple(map(tuple, pads)), preferred_element_type)
+      return wide_out_conv3d(x, kernel, pads, preferred_element_type)
   return xla_conv3d(x, kernel, stride=stride, padding=padding,
                     preferred_element_type=preferred_element_type)
 
@@ -217,3 +226,48 @@ def _flat_patches(x, rows: int, ky: int, kz: int, row_pads) -> Array:
 
 
 conv2d_mmgrad.defvjp(_conv2d_mmgrad_fwd, _conv2d_mmgrad_bwd)
+
+
+def wide_dil_conv3d(x: Array, kernel: Array, pads, preferred_element_type=None) -> Array:
+  """Stride-1 3D convolution as one *dilated* 2D convolution over the x × (y·z) image: the
+  (y, z)-padded volume's kz z-taps are kz contiguous windows of its flattened rows, stacked on
+  the input channels (kz·Cin), and a (kx, ky) kernel with column dilation Z' (one padded
+  z-row) takes the x and y taps.  The output needs no shifted sum; its seam columns (z >= Z)
+  are dropped.  Slower than "wide_out" forward at 48³ × 8 channels (34 against 22 ms), but
+  XLA's gradients of it are cheaper than "wide_out"'s (see `wide_mix_conv3d`)."""
+  b, nx, ny, nz, cin = x.shape
+  kx, ky, kz, _, cout = kernel.shape
+  xp = jnp.pad(x, ((0, 0), (0, 0), pads[1], pads[2], (0, 0)))
+  yp, zp = xp.shape[2], xp.shape[3]
+  oy, oz = yp - ky + 1, zp - kz + 1
+  xf = xp.reshape(b, nx, yp * zp, cin)
+  length = yp * zp - (kz - 1)
+  x3 = jnp.concatenate([xf[:, :, k: k + length] for k in range(kz)], axis=-1)
+  w = kernel.reshape(kx, ky, kz * cin, cout)
+  y = jax.lax.conv_general_dilated(x3, w, window_strides=(1, 1), padding=(tuple(pads[0]), (0, 0)),
+                                   rhs_dilation=(1, zp), dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                   preferred_element_type=preferred_element_type)
+  y = jnp.pad(y, ((0, 0), (0, 0), (0, kz - 1), (0, 0))).reshape(b, y.shape[1], oy, zp, cout)
+  return y[:, :, :, :oz]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def wide_mix_conv3d(x: Array, kernel: Array, pads, preferred_element_type=None) -> Array:
+  """"wide_mix": the forward pass of "wide_out" (`wide_out_conv3d`) with the gradients XLA
+  derives for `wide_dil_conv3d` (the same function): one 3×3×3 convolution with both
+  gradients at 48³ × batch 4, 8 channels, 114 against 146 ms, at 24³ × 16 channels 29 against
+  37 ms (AMD EPYC, 2 cores)."""
+  return wide_out_conv3d(x, kernel, pads, preferred_element_type)
+
+
+def _wide_mix_fwd(x, kernel, pads, preferred_element_type):
+  return wide_out_conv3d(x, kernel, pads, preferred_element_type), (x, kernel)
+
+
+def _wide_mix_bwd(pads, preferred_element_type, res, g):
+  x, kernel = res
+  _, vjp = jax.vjp(lambda v, w: wide_dil_conv3d(v, w, pads, preferred_element_type), x, kernel)
+  return vjp(g.astype(x.dtype))
+
+
+wide_mix_conv3d.defvjp(_wide_mix_fwd, _wide_mix_bwd)
