@@ -1,7 +1,7 @@
 """Every 3D-convolution formulation measured for the hourglass, for the benchmarks.
 
-jaxskel ships two (`jaxskel.ops.conv3d`: "xla" and "wide_out", with "auto" choosing per
-backend); the others, measured on the way to "wide_out" (BUILD_NOTES.md / docs/LOG.md, "CPU
+jaxskel ships three (`jaxskel.ops.conv3d`: "xla", "wide_out" and "wide_mix", with "auto"
+choosing per backend); the others, measured on the way to "wide_out" (BUILD_NOTES.md / docs/LOG.md, "CPU
 speed"), live here so that those measurements stay reproducible:
 
   "slices":     a sum over the kx kernel planes of 2D convolutions over (y, z) on x-slices.

@@ -130,7 +130,7 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_tune(args) -> int:
-  from jaxskel import inference, tune
+  from jaxskel import inference, postprocess, tune
 
   path = inference.default_model_path() if args.checkpoint == "default" else args.checkpoint
   if path is None:
@@ -165,9 +165,10 @@ def cmd_tune(args) -> int:
   bar.close()
   print(tune.write_table(rows, args.output), end="")
   best = tune.best_row(rows, metric=args.metric)
+  point = {k: f"{best[k]:g}" for k in tune.KEYS if k != "control"}
+  point["control"] = postprocess.format_control(best["control"])
   print(f"best {args.metric}: {best[args.metric]:.3f} at "
-        + ", ".join(f"{k} {best[k] if isinstance(best[k], str) else f'{best[k]:g}'}"
-                    for k in tune.KEYS)
+        + ", ".join(f"{k} {point[k]}" for k in tune.KEYS)
         + f" ({best['joints']:.1f} joints on average); wrote {args.output}")
   return 0
 

@@ -166,8 +166,9 @@ def _predict_to(path: str, out: str, volumes: str | None, model, opts, t_model: 
   if volumes:
     save_prediction_volumes(volumes, result)
   sk = result.skeleton
-  c = result.control
-  line = (f"{path}: {sk.num_joints} joints (granularity {c if isinstance(c, str) else f'{c:g}'}"
+  from jaxskel.postprocess import format_control
+
+  line = (f"{path}: {sk.num_joints} joints (granularity {format_control(result.control)}"
           f"{', symmetric' if result.plane is not None else ''}) -> {out}")
   return sk.num_joints, line, timings
 

@@ -3,9 +3,9 @@
     "xla":      lax.conv_general_dilated on the 5-D tensors (cuDNN on a GPU).
     "wide_out": the volume as one x × (y·z) image: a (kx, kz) 2D convolution with the ky taps
                 stacked on the output axis, then a shifted sum over y (`wide_out_conv3d`; the
-                CPU default: its wide rows let YNNPACK use every core).  It also turns a kernel
-                equal to its stride (the 2³/2 convolutions) into a space-to-depth reshape + one
-                matrix multiply and a 1³ kernel into a matrix multiply (`matmul_conv3d`).
+                CPU's forward pass: its wide rows let YNNPACK use every core).  It also turns a
+                kernel equal to its stride (the 2³/2 convolutions) into a space-to-depth reshape
+                + one matrix multiply and a 1³ kernel into a matrix multiply (`matmul_conv3d`).
     "wide_mix": "wide_out"'s forward pass with the gradients XLA derives for the dilated
                 formulation (`wide_dil_conv3d`: a (kx, ky) 2D convolution with column dilation
                 Z' over the same image, the kz z-taps as contiguous windows on the input
@@ -244,9 +244,9 @@ def wide_dil_conv3d(x: Array, kernel: Array, pads, preferred_element_type=None) 
   length = yp * zp - (kz - 1)
   x3 = jnp.concatenate([xf[:, :, k: k + length] for k in range(kz)], axis=-1)
   w = kernel.reshape(kx, ky, kz * cin, cout)
-  y = jax.lax.conv_general_dilated(x3, w, window_strides=(1, 1), padding=(tuple(pads[0]), (0, 0)),
-                                   rhs_dilation=(1, zp), dimension_numbers=("NHWC", "HWIO", "NHWC"),
-                                   preferred_element_type=preferred_element_type)
+  y = jax.lax.conv_general_dilated(
+      x3, w, window_strides=(1, 1), padding=(tuple(pads[0]), (0, 0)), rhs_dilation=(1, zp),
+      dimension_numbers=("NHWC", "HWIO", "NHWC"), preferred_element_type=preferred_element_type)
   y = jnp.pad(y, ((0, 0), (0, 0), (0, kz - 1), (0, 0))).reshape(b, y.shape[1], oy, zp, cout)
   return y[:, :, :, :oz]
 
@@ -255,8 +255,8 @@ def wide_dil_conv3d(x: Array, kernel: Array, pads, preferred_element_type=None) 
 def wide_mix_conv3d(x: Array, kernel: Array, pads, preferred_element_type=None) -> Array:
   """"wide_mix": the forward pass of "wide_out" (`wide_out_conv3d`) with the gradients XLA
   derives for `wide_dil_conv3d` (the same function): one 3×3×3 convolution with both
-  gradients at 48³ × batch 4, 8 channels, 114 against 146 ms, at 24³ × 16 channels 29 against
-  37 ms (AMD EPYC, 2 cores)."""
+  gradients at 48³ × batch 4, 8 channels, 84 against 120 ms, at 24³ × 16 channels 32 against
+  45 ms (AMD EPYC, 2 cores; `benchmarks/conv_backward.py`)."""
   return wide_out_conv3d(x, kernel, pads, preferred_element_type)
 
 
