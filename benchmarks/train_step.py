@@ -3,6 +3,7 @@
     python benchmarks/train_step.py [--presets cpu paper] [--cfg.KEY=VALUE ...] [--steps 3]
         [--rounds 1] [--checkout DIR ...] [--real DATA_DIR] [--flops] [--peak]
         [--host-devices N] [--batch-size B] [--json OUT] [--malloc tuned|system]
+        [--xla-flags FLAGS ...]
 
 Each (checkout, preset) runs in its own subprocess with that checkout on ``sys.path``:
 `create_state`, one compiled `train_step` (donated state), then timed steps.  The subprocesses
@@ -29,7 +30,9 @@ count of the compiled step (``cost_analysis``) and of the same step with ``conv_
 (cores × 2 FMA units × SIMD lanes × 2 × clock, from /proc/cpuinfo) and two measured ceilings in
 the first checkout: a large matrix multiply and the best single 3×3×3 convolution of the preset
 (forward + both gradients).  The subprocesses run with the `jaxskel` command's CPU settings
-(`jaxskel.runtime`: tuned malloc, `configure_cpu`) unless ``--malloc system``.  Prints a table;
+(`jaxskel.runtime`: tuned malloc, `configure_cpu`) unless ``--malloc system``.
+``--xla-flags FLAGS`` (repeatable; ``""`` is none) runs every checkout once per value, with
+those flags added to XLA_FLAGS, so XLA options are compared in the same turns.  Prints a table;
 ``--json`` writes the records.
 """
 
@@ -168,10 +171,13 @@ def nominal_peak() -> dict:
 class Child:
   """One (checkout, preset) subprocess, driven a command at a time."""
 
-  def __init__(self, checkout, preset, overrides, real, env):
+  def __init__(self, checkout, preset, overrides, real, env, xla_flags=None):
     spec = os.path.join(checkout, "experiments", "configs", f"{preset}.py")
     env = dict(env or os.environ)
     env["PYTHONPATH"] = os.pathsep.join([checkout] + [p for p in [env.get("PYTHONPATH")] if p])
+    if xla_flags:
+      env["XLA_FLAGS"] = " ".join([env.get("XLA_FLAGS", ""), xla_flags]).strip()
+    self.xla_flags = xla_flags
     self.name = f"{os.path.basename(os.path.abspath(checkout))}:{preset}"
     self.proc = subprocess.Popen([sys.executable, "-c", CHILD, spec, json.dumps(overrides),
                                   real or ""], cwd=checkout, env=env, text=True,
@@ -221,6 +227,9 @@ def main():
   ap.add_argument("--malloc", choices=("tuned", "system"), default="tuned",
                   help="start each process with jaxskel.runtime.CPU_GLIBC_TUNABLES "
                        "(default, as the jaxskel command runs) or the system's malloc settings")
+  ap.add_argument("--xla-flags", action="append", default=None, metavar="FLAGS",
+                  help="run every checkout once per value with these XLA flags added "
+                       "(repeatable; \"\" is none)")
   args, rest = ap.parse_known_args()
   overrides = [r for r in rest if r.startswith("--cfg.")]
   if len(overrides) != len(rest):
@@ -242,7 +251,8 @@ def main():
   peak = nominal_peak()
   rows = []
   for preset in args.presets:
-    children = [Child(c, preset, overrides, args.real, env) for c in checkouts]
+    children = [Child(c, preset, overrides, args.real, env, flags) for c in checkouts
+                for flags in (args.xla_flags or [None])]
     if args.peak:
       children[0].extra["probe"] = children[0].ask("probe")
     if args.flops:
@@ -258,7 +268,7 @@ def main():
       s = median(ch.syn)
       row = {**ch.info, "checkout": os.path.dirname(os.path.dirname(os.path.dirname(
           ch.info["preset"]))), "overrides": overrides, "step_s": s, "step_times": ch.syn,
-          "examples_per_s": ch.info["batch_size"] / s, **ch.extra}
+          "examples_per_s": ch.info["batch_size"] / s, "xla_flags": ch.xla_flags, **ch.extra}
       if args.real:
         row.update(real_step_s=median(ch.real), real_step_times=ch.real,
                    real_over_synthetic=median(ch.real) / s, data=args.real)
@@ -274,8 +284,13 @@ def main():
   print(f"{'checkout:preset':<22} {'grid':>4} {'mod':>3} {'batch':>5} {'first s':>8} "
         f"{'step s':>7} {'ex/s':>6} {'×first':>6} {'real/syn':>8} {'GF/ex':>6} {'GF/s':>6} "
         f"{'peak MiB':>8}")
+  variants = sorted({r["xla_flags"] for r in rows if r["xla_flags"]})
+  for i, v in enumerate(variants):
+    print(f"flags {i + 1}: {v}")
   for r in rows:
     name = f"{os.path.basename(r['checkout'])}:{os.path.basename(r['preset'])[:-3]}"
+    if args.xla_flags:
+      name += f"+f{variants.index(r['xla_flags']) + 1}" if r["xla_flags"] else "+f0"
     print(f"{name[:22]:<22} {r['grid']:>4} {r['modules']:>3} {r['batch_size']:>5} "
           f"{r['first_step_s']:>8.1f} {r['step_s']:>7.3f} {r['examples_per_s']:>6.2f} "
           f"{r['vs_first']:>6.2f} {r.get('real_over_synthetic', float('nan')):>8.3f} "

@@ -211,8 +211,9 @@ class TrainConfig:
   (``fold_in(key(seed), step)``) and the data order.
   init_from: a model folder (``jaxskel export-model``, or the shipped one: "default") whose
   parameters and batch statistics start a new run (fresh optimizer, step 0; warm start).
-  resume_from: a checkpoints folder to resume from when the workdir has none (a run carried
-  across machines in the repository: params, batch statistics and optimizer state).
+  resume_from: a checkpoints folder (or a training workdir holding one) to resume from when
+  the workdir has none (a run carried across machines in the repository: params, batch
+  statistics and optimizer state).
   auto_control_prob: probability that a training example that is not a coarsened copy is
     shown with the ``auto`` granularity (``model.control_auto``) instead of its own, so that
     ``auto`` learns the artists' rig of each shape (drawn in the step from

@@ -321,6 +321,14 @@ def test_stop_resume_from_a_carried_folder_and_warm_start(tiny, tmp_path):
   assert any(not np.allclose(np.asarray(x), np.asarray(y)) for x, y in zip(
       jax.tree_util.tree_leaves(got.params), jax.tree_util.tree_leaves(first.params)))
   assert os.listdir(tmp_path / "carried") == ["1"]  # the carried folder is read, not changed
+  # A training workdir is taken too (its checkpoints folder), as --checkpoint takes one.
+  from_workdir = config.load_config(f"{CPU}:runlocal", _overrides(
+      tiny, **common, **{"train.resume_from": str(tmp_path / "a")}))
+  summary = train.fit(from_workdir, str(tmp_path / "c"), **quiet)
+  assert summary["start_step"] == 1 and summary["final_step"] == 3
+  again, _ = _state(tmp_path / "c", from_workdir)
+  for x, y in zip(jax.tree_util.tree_leaves(again.params), jax.tree_util.tree_leaves(got.params)):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
   # Warm start: a new run from an exported model starts at its parameters.
   from jaxskel import inference
 

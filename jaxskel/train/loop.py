@@ -67,7 +67,10 @@ def fit(cfg: ExperimentConfig, workdir: str, *, log: Callable[[str], None] | Non
   if restored is None and cfg.train.resume_from:
     if not os.path.isdir(cfg.train.resume_from):
       raise JaxskelError(f"train.resume_from {cfg.train.resume_from!r}: no such folder")
-    with Checkpointer(cfg.train.resume_from, keep=cfg.train.keep, log=log) as carried:
+    carried_dir = cfg.train.resume_from  # a checkpoints folder, or a workdir holding one
+    if os.path.isdir(os.path.join(carried_dir, "checkpoints")):
+      carried_dir = os.path.join(carried_dir, "checkpoints")
+    with Checkpointer(carried_dir, keep=cfg.train.keep, log=log) as carried:
       restored = carried.restore(abstract_state(cfg=cfg))
     if restored is None:
       raise JaxskelError(f"train.resume_from {cfg.train.resume_from!r}: no loadable checkpoint")
