@@ -143,9 +143,10 @@ def reexec_command(environ=None, orig_argv=None, executable=None, platform=None,
 
 
 def set_host_devices(n: int) -> None:
-  """Split the CPU into `n` XLA devices (data parallel over them).  On a small CPU one XLA
-  device keeps about one core busy in the training step; 2 devices on 2 cores trained the
-  default model 1.1-1.3x faster (BUILD_NOTES.md).  Must run before jax initialises its backend."""
+  """Split the CPU into `n` XLA devices (data parallel over them).  Since the convolutions use
+  both cores of one device (YNNPACK), 2 devices on 2 cores are slower: the cpu preset's step at
+  0.69x of one device's (BUILD_NOTES.md, session 10; the first shipped run, with another
+  formulation, trained 1.1-1.3x faster on 2).  Must run before jax initialises its backend."""
   if n < 1:
     raise JaxskelError(f"--host-devices {n}: must be at least 1")
   flag = f"--xla_force_host_platform_device_count={n}"

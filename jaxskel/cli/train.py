@@ -89,7 +89,8 @@ def add_train(sub, common) -> None:
   p.add_argument("--workdir", required=True)
   p.add_argument("--host-devices", type=int, default=None, metavar="N",
                  help="split the CPU into N XLA devices and train data-parallel over them "
-                 "(2 on a 2-core machine trained 1.1-1.3x faster; the batch must divide by N)")
+                 "(on a 2-core machine one device is faster: 2 ran the cpu preset's step at "
+                 "0.69x of 1; the batch must divide by N)")
   p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() "
                  "first (multi-host)")
   p.set_defaults(run=cmd_train, allow_unknown=True)
