@@ -33,6 +33,14 @@ def _ocp():
   return ocp
 
 
+def checkpoints_dir(path: str | os.PathLike) -> str:
+  """The checkpoints folder `path` names: its ``checkpoints`` subfolder when it is a training
+  workdir, else `path` itself."""
+  path = os.fspath(path)
+  sub = os.path.join(path, "checkpoints")
+  return sub if os.path.isdir(sub) else path
+
+
 class Checkpointer:
   """Save/restore train states under ``directory`` (see the module docstring)."""
 

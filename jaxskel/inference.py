@@ -88,8 +88,7 @@ def load_model(path: str | os.PathLike, *, step: int | None = None) -> LoadedMod
   if not os.path.isdir(path):
     raise InputError(path, "no such model folder (expected a training workdir, its checkpoints "
                      "folder or an exported model folder)")
-  ck = os.path.join(path, "checkpoints") if os.path.isdir(os.path.join(path, "checkpoints")) \
-      else path
+  ck = checkpoint.checkpoints_dir(path)
   if not any(n.isdigit() for n in os.listdir(ck)):
     raise InputError(path, "no checkpoints here (expected a training workdir or an exported "
                      "model folder)")

@@ -37,14 +37,8 @@ def check_control(value) -> float | str:
   """A granularity as the API takes it: a number in [0, 1] (a string such as "0.05" too) or
   ``"auto"`` (the rig the network's training data gives such a shape; models trained with
   ``model.control_auto``).  Anything else is a `JaxskelError`."""
-  if isinstance(value, str):
-    text = value.strip().lower()
-    if text == AUTO_CONTROL:
-      return AUTO_CONTROL
-    try:
-      value = float(text)
-    except ValueError:
-      raise JaxskelError(f"granularity {value!r}: a number in [0, 1] or 'auto'") from None
+  if isinstance(value, str) and value.strip().lower() == AUTO_CONTROL:
+    return AUTO_CONTROL
   try:
     c = float(value)
   except (TypeError, ValueError):

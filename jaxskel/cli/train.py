@@ -59,10 +59,9 @@ def cmd_export_model(args) -> int:
   if args.state:
     from jaxskel import checkpoint
 
-    ck = os.path.join(args.checkpoint, "checkpoints") if os.path.isdir(
-        os.path.join(args.checkpoint, "checkpoints")) else args.checkpoint
     try:
-      s = checkpoint.carry_state(ck, args.output, step=args.step)
+      s = checkpoint.carry_state(checkpoint.checkpoints_dir(args.checkpoint), args.output,
+                                 step=args.step)
     except ValueError as e:
       raise InputError(args.checkpoint, str(e)) from None
     print(f"wrote the train state of step {s} to {args.output} "

@@ -30,7 +30,8 @@ Array = jax.Array
 # What "auto" resolves to, per JAX backend (see BUILD_NOTES.md, "CPU speed"): on a GPU/TPU the
 # plain convolution goes to cuDNN / the TPU's conv unit, which no reformulation beats.  On the
 # CPU "wide_mix" (wide_out's forward, the dilated formulation's gradients): the cpu preset's
-# training step 1.22x c8577a3's examples/s where wide_out gave 0.98x (docs/LOG.md, session 9).
+# training step 1.22x c8577a3's examples/s where wide_out gave 0.98x (docs/LOG.md, session 9;
+# 1.02-1.03x on session 10's VM, where the two were within 1 % of each other).
 AUTO_IMPL = {"cpu": "wide_mix"}
 
 # See `wide_out_conv3d`.  Input channels are zero-padded to a multiple of CIN_MULTIPLE: YNNPACK's

@@ -37,7 +37,7 @@ def fit(cfg: ExperimentConfig, workdir: str, *, log: Callable[[str], None] | Non
         progress: bool = True) -> dict:
   """Trains (or resumes) under `workdir`.  Returns a summary dict."""
   from jaxskel import config as config_lib
-  from jaxskel.checkpoint import Checkpointer
+  from jaxskel.checkpoint import Checkpointer, checkpoints_dir
 
   log = log or (lambda m: print(m, file=sys.stderr))
   # Everything that can be refused is checked before anything is created in the workdir (no
@@ -67,10 +67,8 @@ def fit(cfg: ExperimentConfig, workdir: str, *, log: Callable[[str], None] | Non
   if restored is None and cfg.train.resume_from:
     if not os.path.isdir(cfg.train.resume_from):
       raise JaxskelError(f"train.resume_from {cfg.train.resume_from!r}: no such folder")
-    carried_dir = cfg.train.resume_from  # a checkpoints folder, or a workdir holding one
-    if os.path.isdir(os.path.join(carried_dir, "checkpoints")):
-      carried_dir = os.path.join(carried_dir, "checkpoints")
-    with Checkpointer(carried_dir, keep=cfg.train.keep, log=log) as carried:
+    with Checkpointer(checkpoints_dir(cfg.train.resume_from), keep=cfg.train.keep,
+                      log=log) as carried:
       restored = carried.restore(abstract_state(cfg=cfg))
     if restored is None:
       raise JaxskelError(f"train.resume_from {cfg.train.resume_from!r}: no loadable checkpoint")
