@@ -16,7 +16,9 @@ table in the paper's layout plus RigNet's measures, then the same per category: 
 quadruped, creature, and chain rigs, i.e. references whose bones form one path), OUT/granularity.csv
 and, with --plot, the joint count against the granularity (mean over the characters of the
 first folder).  --workdir adds the training curve (OUT/curve.csv, --curve-plot PNG), the
-wall time and examples per second of that run; --dataset adds record counts per split of the
+wall time and examples per second of that run (a training workdir, or a train state carried with
+`jaxskel export-model --state`, which keeps the run's metrics log); --curve CSV takes the curve
+from an earlier report's curve.csv instead, for a run whose log is gone; --dataset adds record counts per split of the
 datasets it trained on.  --notes BUILD_NOTES.md replaces the text between
 ``<!-- report:begin -->`` and ``<!-- report:end -->`` there with OUT/report.md.
 
@@ -149,6 +151,25 @@ def run_time(workdir: str) -> dict:
           "examples_per_second": float(np.median(eps)) if eps else None}
 
 
+def read_curve(path: str) -> list[dict]:
+  """The rows of a curve.csv (`curve_rows` as `write_csv` wrote them; empty cells None)."""
+  with open(path, newline="") as f:
+    rows = list(csv.DictReader(f))
+  return [{k: (None if v in ("", None) else int(v) if k == "step" else float(v))
+           for k, v in r.items()} for r in rows]
+
+
+def card_run_time(model_path: str) -> dict:
+  """The run time a model folder's card records (``card.training``), as `run_time` gives."""
+  try:
+    with open(os.path.join(model_path, "model.json")) as f:
+      t = json.load(f)["card"]["training"]
+    return {"steps": int(t["steps"]), "wall_minutes": float(t["wall_time_minutes"]),
+            "examples_per_second": float(t["median_examples_per_second"])}
+  except (OSError, KeyError, TypeError, ValueError):
+    return {}
+
+
 def plot_training_curve(rows, path):
   from matplotlib.backends.backend_agg import FigureCanvasAgg
   from matplotlib.figure import Figure
@@ -247,6 +268,9 @@ def main(argv=None):
                  help="granularities of the joint-count curve")
   p.add_argument("--plot", default=None, help="write the granularity plot here (.png)")
   p.add_argument("--workdir", default=None, help="the training workdir of the model (curve, time)")
+  p.add_argument("--curve", default=None, help="a curve.csv an earlier report wrote "
+                 "(OUT/curve.csv), for a run whose metrics log is gone; its wall time and "
+                 "examples per second then come from the model card's 'training'")
   p.add_argument("--curve-plot", default=None, help="write the training curve here (.png)")
   p.add_argument("--dataset", action="append", default=[], help="a dataset it trained on "
                  "(record counts per split; repeatable)")
@@ -286,13 +310,13 @@ def main(argv=None):
     f.write(text)
   print(text)
   report = ["### Held-out results", "", text]
-  if args.workdir:
-    rows = curve_rows(args.workdir)
+  if args.workdir or args.curve:
+    rows = curve_rows(args.workdir) if args.workdir else read_curve(args.curve)
     if rows:
       write_csv(os.path.join(args.out, "curve.csv"), rows)
       if args.curve_plot:
         plot_training_curve(rows, args.curve_plot)
-      rt = run_time(args.workdir)
+      rt = run_time(args.workdir) if args.workdir else card_run_time(path)
       report += ["### Training curve", "",
                  "| step | train loss | val loss | val CD-joint | val CD-joint2bone | joints pred / ref |",
                  "|---|---|---|---|---|---|"]

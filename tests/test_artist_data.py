@@ -311,7 +311,11 @@ def test_stop_resume_from_a_carried_folder_and_warm_start(tiny, tmp_path):
 
   assert cli.main(["export-model", str(tmp_path / "a"), "-o", str(tmp_path / "carried"),
                    "--state"]) == 0
-  assert os.listdir(tmp_path / "carried") == ["1"]
+  assert sorted(os.listdir(tmp_path / "carried")) == ["1", "metrics.jsonl"]
+  # the run's metrics log travels with it, up to the carried step (the report's curve)
+  carried_log = train.read_metrics(str(tmp_path / "carried"))
+  assert carried_log and carried_log == [r for r in train.read_metrics(str(tmp_path / "a"))
+                                         if r["step"] <= 1]
   on = config.load_config(f"{CPU}:runlocal", _overrides(
       tiny, **common, **{"train.resume_from": str(tmp_path / "carried")}))
   summary = train.fit(on, str(tmp_path / "b"), **quiet)
@@ -320,7 +324,8 @@ def test_stop_resume_from_a_carried_folder_and_warm_start(tiny, tmp_path):
   assert step == 3 and int(got.step) == 3
   assert any(not np.allclose(np.asarray(x), np.asarray(y)) for x, y in zip(
       jax.tree_util.tree_leaves(got.params), jax.tree_util.tree_leaves(first.params)))
-  assert os.listdir(tmp_path / "carried") == ["1"]  # the carried folder is read, not changed
+  # the carried folder is read, not changed
+  assert sorted(os.listdir(tmp_path / "carried")) == ["1", "metrics.jsonl"]
   # A training workdir is taken too (its checkpoints folder), as --checkpoint takes one.
   from_workdir = config.load_config(f"{CPU}:runlocal", _overrides(
       tiny, **common, **{"train.resume_from": str(tmp_path / "a")}))

@@ -55,6 +55,26 @@ def test_curve_rows_and_run_time(tmp_path):
   assert c["step"] == 20 and c["train_loss"] == 0.75 and c["val_loss"] == 0.7
   t = report.run_time(str(tmp_path))
   assert t["steps"] == 30 and t["wall_minutes"] == 2.0 and t["examples_per_second"] == 4
+  # the curve as a report wrote it reads back (for a run whose log is gone), its run time
+  # from the model card
+  report.write_csv(str(tmp_path / "curve.csv"), [c, {**c, "step": 40, "val_cd_joint": None}])
+  back = report.read_curve(str(tmp_path / "curve.csv"))
+  assert back[0] == c and back[1]["step"] == 40 and back[1]["val_cd_joint"] is None
+  (tmp_path / "model.json").write_text(json.dumps({"card": {"training": {
+      "steps": 1200, "wall_time_minutes": 41.4, "median_examples_per_second": 1.976}}}))
+  assert report.card_run_time(str(tmp_path)) == {"steps": 1200, "wall_minutes": 41.4,
+                                                 "examples_per_second": 1.976}
+  assert report.card_run_time(str(tmp_path / "nowhere")) == {}
+
+
+def test_the_committed_curve_is_the_shipped_runs():
+  """experiments/state/cpu/curve.csv (the report's --curve for the shipped run, whose log
+  was lost with its machine) ends at the committed state's step."""
+  root = Path(__file__).resolve().parents[1]
+  rows = report.read_curve(str(root / "experiments" / "state" / "cpu" / "curve.csv"))
+  card = json.loads((root / "jaxskel" / "assets" / "default_model" / "model.json").read_text())
+  assert rows[-1]["step"] == card["card"]["training"]["selected_step"]
+  assert all(a["step"] < b["step"] for a, b in zip(rows, rows[1:]))
 
 
 def test_replace_section_keeps_the_rest(tmp_path):

@@ -42,6 +42,29 @@ def _folder_size(path: str) -> int:
   return sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(path) for f in fs)
 
 
+def _carry_metrics_log(workdir: str, out_dir: str, step: int) -> int:
+  """Copies a training workdir's metrics log (its rows up to `step`) beside a carried train
+  state, so that the run's curve travels with the state committed to a repository (the
+  workdir stays on the machine that trained).  Returns the number of rows copied."""
+  src = os.path.join(workdir, "metrics.jsonl")
+  if not os.path.isfile(src):
+    return 0
+  keep = []
+  with open(src) as f:
+    for line in f:
+      try:
+        row = json.loads(line)
+      except ValueError:
+        continue  # a line cut by a killed run
+      if isinstance(row, dict) and int(row.get("step", 0)) <= step:
+        keep.append(json.dumps(row))
+  tmp = os.path.join(out_dir, "metrics.jsonl.partial")
+  with open(tmp, "w") as f:
+    f.write("".join(k + "\n" for k in keep))
+  os.replace(tmp, os.path.join(out_dir, "metrics.jsonl"))
+  return len(keep)
+
+
 def cmd_export_model(args) -> int:
   """A trained model's parameters and batch statistics (no optimizer state) as a model folder
   (model.json with the config and a data card, params/), as shipped in the package; with
@@ -64,9 +87,12 @@ def cmd_export_model(args) -> int:
                                  step=args.step)
     except ValueError as e:
       raise InputError(args.checkpoint, str(e)) from None
+    log_rows = _carry_metrics_log(args.checkpoint, args.output, s)
     print(f"wrote the train state of step {s} to {args.output} "
           f"({_folder_size(args.output) / 2**20:.2f} MiB); "
-          f"resume it anywhere with --cfg.train.resume_from={args.output}")
+          f"resume it anywhere with --cfg.train.resume_from={args.output}"
+          + (f"; with the run's metrics log up to that step ({log_rows} rows: "
+             f"experiments/report.py --workdir {args.output} draws its curve)" if log_rows else ""))
     return 0
   model = inference.load_model(args.checkpoint, step=args.step)
   card = {}
@@ -116,7 +142,8 @@ def add_export_model(sub, common) -> None:
   p.add_argument("--state", action="store_true", help="write the whole train state (params, "
                  "batch statistics, optimizer state; the latest checkpoint unless --step) as a "
                  "checkpoints folder that --cfg.train.resume_from continues from, e.g. on "
-                 "another machine (commit it to carry a run)")
+                 "another machine (commit it to carry a run), with the workdir's metrics log "
+                 "up to that step (the run's curve for experiments/report.py --workdir)")
   p.set_defaults(run=cmd_export_model)
 
 
