@@ -512,3 +512,42 @@ def test_robot_joints_inside_parts_not_gaps():
     w = P.winding_numbers(ch.mesh, ch.skeleton.joints)
     bad = [n for n, x in zip(ch.skeleton.names, w) if x <= 0.5]
     assert not bad, (s, ch.meta["variant"], bad)
+
+
+def test_blob_extras_are_unrigged_and_every_joint_stays_inside():
+  """Generator 1.2's blob extras (a hat, spikes, cactus arms; `builders.BLOB_EXTRAS`) come at
+  about their rates, add no joint (the chain ignores them, as the artists' chains do), reach
+  above the top joint (hats, spikes) or out to the sides (cactus arms), and every joint stays
+  inside the closed shells; the root sits near the floor."""
+  from jaxskel.data.procedural import builders
+
+  traits = [P.sample_traits(s, category="blob") for s in range(60)]
+  for name, p in builders.BLOB_EXTRAS.items():
+    n = sum(name in t for t in traits)
+    assert abs(n - 60 * p) <= 3 * math.sqrt(60 * p * (1 - p)) + 1, (name, n, p)
+  chain = {"body", "head", "head2", "head3", "top"}
+  want = {"hat": lambda t: t.get("hat") == "sombrero" and "spikes" not in t,
+          "spikes": lambda t: "spikes" in t and "hat" not in t,
+          "cactus_arms": lambda t: t.get("cactus_arms") and len(t) == 1,
+          "plain": lambda t: not t}
+  chars = {k: P.generate(_first("blob", w), category="blob", cfg=TRAIT_CFG)
+           for k, w in want.items()}
+  for key, ch in chars.items():
+    sk, V = ch.skeleton, ch.mesh.vertices
+    assert set(sk.names) <= chain, (key, sk.names)
+    w = P.winding_numbers(P.closed_mesh(ch), sk.joints)
+    assert np.all(w > 0.5), (key, w)
+    h = V[:, 1].max() - V[:, 1].min()
+    assert sk.joints[sk.index("body"), 1] - V[:, 1].min() < 0.08 * h, key   # root at the floor
+  top = {k: c.skeleton.joints[:, 1].max() for k, c in chars.items()}
+  height = {k: c.mesh.vertices[:, 1].max() for k, c in chars.items()}
+  for k in ("hat", "spikes"):   # the extra stands above the chain by more than a plain top
+    assert (height[k] - top[k]) / height[k] > (height["plain"] - top["plain"]) / height["plain"]
+  arms = chars["cactus_arms"]
+  span = np.ptp(arms.mesh.vertices[:, 0]) / np.ptp(arms.mesh.vertices[:, 1])
+  assert span > 0.9, span
+  # a hat is its own closed shell: components that hold no joint
+  hat = chars["hat"]
+  lab = _labels(hat)
+  holding = set().union(*(_components_around(hat, j) for j in hat.skeleton.joints))
+  assert len(set(lab) - holding) >= 2, "brim and crown: separate shells without joints"

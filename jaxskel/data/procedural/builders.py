@@ -12,7 +12,8 @@ from jaxskel.data.procedural.builders_body import (_animal_head, _animal_head_pa
                                                    _flat_chain, _quad_body, _quad_params, _tail,
                                                    _tail_params, _upright)
 from jaxskel.data.procedural.builders_robot import _build_robot
-from jaxskel.data.procedural.parts import _bent_points, _dir, _end_point, _frame, _unit
+from jaxskel.data.procedural.parts import (_bent_points, _dir, _end_point, _frame, _tube,
+                                           _unit)
 from jaxskel.data.procedural.wings import add_wings
 
 
@@ -477,12 +478,20 @@ def _build_fantasy(b: _Builder) -> None:
     _upright(b, style, lower="snake")
 
 
+# Unrigged extras of the blobs (generator 1.2), drawn from their own stream (`b.arng`): what
+# the artists' chain-rigged blobs carry and the chain ignores (train-artist's AnimMonster and
+# Platformer characters, real game blobs): a hat, spikes, cactus arms.  Each rate is its own.
+BLOB_EXTRAS = dict(hat=0.3, spikes=0.25, cactus_arms=0.2)
+HATS = ("sombrero", "top_hat", "helmet")
+
+
 def _build_blob(b: _Builder) -> None:
-  """Blobs rigged with a vertical chain of 2-4 joints (as several real game characters are)."""
+  """Blobs rigged with a vertical chain of 2-4 joints from the floor up (as several real game
+  characters are), with unrigged feet, arms, ears and (since 1.2) hats, spikes and cactus arms."""
   n = b.randint(2, 4)
   shape = b.pick(("pear", "round", "tall", "mushroom"))
   b.variant = shape
-  w0 = b.u(0.28, 0.45)
+  w0 = b.u(0.28, 0.6)
   prof = {"pear": [1.0, 0.8, 0.65, 0.55], "round": [0.9, 1.0, 0.95, 0.8],
           "tall": [0.7, 0.68, 0.66, 0.64], "mushroom": [0.55, 0.6, 1.1, 1.25]}[shape]
   widths = np.interp(np.linspace(0, 3, n), range(4), prof) * w0 * np.array(
@@ -493,7 +502,9 @@ def _build_blob(b: _Builder) -> None:
   depth = b.u(0.75, 1.0)
   js, prev = [], None
   for i in range(n):
-    prev = b.joint(names[i], prev, (0.0, edges[i] + bh * (0.35 if i else 0.25), 0.0))
+    # the root near the floor (the bottom of the first part is 0.22 bh below its edge), as the
+    # artists put it; the others a third into their part
+    prev = b.joint(names[i], prev, (0.0, edges[i] + bh * 0.35 if i else 0.04 - 0.22 * bh, 0.0))
     js.append(prev)
     b.ell(prev, (0.0, edges[i] + bh * 0.5, 0.0), (widths[i], bh * 0.72, widths[i] * depth))
     b._touch(prev, widths[i] * 0.5)
@@ -517,7 +528,8 @@ def _build_blob(b: _Builder) -> None:
       b.ell(js[0], (widths[0] * 0.45, fw * 0.45, widths[0] * 0.35), (fw, fw * 0.5, fw * 1.3))
 
     b.pair(foot)
-  if b.chance(0.4) and n >= 2:  # little arms
+  extras = _blob_extras(b, js, widths, edges, bh, depth)
+  if b.chance(0.4) and n >= 2 and "cactus_arms" not in extras:  # little arms
     mid = js[n // 2 - (1 if n == 2 else 0)]
     y = b.L(mid)[1]
     wm = float(np.interp(y, edges[:-1] + bh * 0.5, widths))
@@ -537,6 +549,64 @@ def _build_blob(b: _Builder) -> None:
 
     b.pair(ear)
   b.forward = None
+
+
+def _blob_extras(b: _Builder, js: list[int], widths, edges, bh: float, depth: float) -> dict:
+  """Hats and spikes (separate closed shells) and cactus arms (blended), all unrigged, owned
+  by the chain joint they sit on; recorded in ``b.traits``.  A fixed number of draws from
+  `b.arng`, so that each extra's presence does not move the others."""
+  r = b.arng
+  u = r.random(8)
+  n = len(js)
+  top, wt = js[-1], float(widths[-1])
+  cy = float(edges[n - 1] + bh * 0.5)          # centre of the top part
+  hy = bh * 0.72                               # its half height
+  y_top = cy + hy
+  out = {}
+  if u[0] < BLOB_EXTRAS["hat"]:
+    kind = HATS[min(int(u[3] * len(HATS)), len(HATS) - 1)]
+    out["hat"] = kind
+    if kind == "helmet":                       # a cap over the top part, interpenetrating it
+      c = np.array([0.0, cy + hy * r.uniform(0.25, 0.45), 0.0])
+      b.sphere(top, c, wt, n=10, radii=(wt * 1.08, hy * 0.75, wt * depth * 1.08))
+    else:
+      sombrero = kind == "sombrero"
+      brim_r = wt * (r.uniform(1.6, 2.4) if sombrero else r.uniform(1.1, 1.4))
+      y0 = y_top - hy * r.uniform(0.15, 0.35)
+      v, f, _ = _tube([(0.0, y0, 0.0), (0.0, y0 + 0.03, 0.0)], [brim_r, brim_r],
+                      sections=20, caps="flat")
+      b.rigid_mesh(top, v, f)
+      wc = wt * r.uniform(0.55, 0.8)
+      hc = r.uniform(0.25, 0.45) if sombrero else r.uniform(0.35, 0.6)
+      v, f, _ = _tube([(0.0, y0 - 0.05, 0.0), (0.0, y0 + hc, 0.0)],
+                      [wc, wc * (0.8 if sombrero else 1.0)], sections=14,
+                      caps="round" if sombrero else "flat")
+      b.rigid_mesh(top, v, f)
+  if u[1] < BLOB_EXTRAS["spikes"]:
+    k = int(6 + u[4] * 13)                     # 6-18 spikes on the upper half of the top part
+    out["spikes"] = k
+    radii = np.array([wt, hy, wt * depth])
+    for _ in range(k):
+      az, el = r.uniform(0, 2 * np.pi), r.uniform(0.15, 1.45)
+      d = np.array([np.cos(el) * np.cos(az), np.sin(el), np.cos(el) * np.sin(az)])
+      base = np.array([0.0, cy, 0.0]) + d / math.sqrt(float(np.sum((d / radii) ** 2)))
+      length, rb = r.uniform(0.15, 0.5), r.uniform(0.03, 0.07)
+      v, f, _ = _tube([base - d * rb * 2.0, base + d * length], [rb, rb * 0.12], sections=6)
+      b.rigid_mesh(top, v, f)
+  if u[2] < BLOB_EXTRAS["cactus_arms"] and n >= 2:
+    out["cactus_arms"] = True
+    i = min(n - 1, max(0, int(n * u[5])))     # the part the arms grow from
+    y = float(edges[i] + bh * r.uniform(0.3, 0.6))
+    wm = float(widths[i])
+    ra = wm * r.uniform(0.15, 0.25)
+    for sx in (1.0, -1.0):
+      p0 = np.array([sx * wm * 0.6, y, 0.0])
+      p1 = p0 + np.array([sx * wm * r.uniform(0.5, 0.9), r.uniform(-0.02, 0.05), 0.0])
+      p2 = p1 + np.array([0.0, r.uniform(0.15, 0.35), r.uniform(-0.03, 0.03)])
+      b.cone(js[i], p0, p1, ra, ra)
+      b.cone(js[i], p1, p2, ra, ra * 0.85)
+  b.traits.update(out)
+  return out
 
 
 _BUILDERS = {"humanoid": _build_humanoid, "biped": _build_biped, "quadruped": _build_quadruped,

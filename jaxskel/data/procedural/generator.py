@@ -203,6 +203,7 @@ def _build(seed: int, category: str, cfg: ProceduralConfig) -> tuple[_Builder, i
   b.box_n = int(np.clip(round(math.sqrt(target / 30 / 12)), 2, 8))
   b.seed, b.category_index = int(seed), CATEGORIES.index(category)
   b.trng = np.random.default_rng([int(seed), CATEGORIES.index(category), 0x7EA17])
+  b.arng = np.random.default_rng([int(seed), CATEGORIES.index(category), 0xB10B])  # blob extras
   b.traits = _traits.draw(b, category)
   _BUILDERS[category](b)
   _traits.finish(b)
