@@ -67,14 +67,16 @@ def test_curve_rows_and_run_time(tmp_path):
   assert report.card_run_time(str(tmp_path / "nowhere")) == {}
 
 
-def test_the_committed_curve_is_the_shipped_runs():
-  """experiments/state/cpu/curve.csv (the report's --curve for the shipped run, whose log
-  was lost with its machine) ends at the committed state's step."""
+def test_the_committed_state_carries_its_runs_curve():
+  """experiments/state/cpu (the shipped run's train state, `export-model --state`) carries the
+  run's metrics log, so the report draws its curve on a fresh machine (`--workdir
+  experiments/state/cpu`); the curve ends at the selected step."""
   root = Path(__file__).resolve().parents[1]
-  rows = report.read_curve(str(root / "experiments" / "state" / "cpu" / "curve.csv"))
+  rows = report.curve_rows(str(root / "experiments" / "state" / "cpu"))
   card = json.loads((root / "jaxskel" / "assets" / "default_model" / "model.json").read_text())
-  assert rows[-1]["step"] == card["card"]["training"]["selected_step"]
+  assert rows and rows[-1]["step"] == card["card"]["training"]["selected_step"]
   assert all(a["step"] < b["step"] for a, b in zip(rows, rows[1:]))
+  assert report.run_time(str(root / "experiments" / "state" / "cpu"))["steps"] == rows[-1]["step"]
 
 
 def test_replace_section_keeps_the_rest(tmp_path):
