@@ -42,29 +42,6 @@ def _folder_size(path: str) -> int:
   return sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(path) for f in fs)
 
 
-def _carry_metrics_log(workdir: str, out_dir: str, step: int) -> int:
-  """Copies a training workdir's metrics log (its rows up to `step`) beside a carried train
-  state, so that the run's curve travels with the state committed to a repository (the
-  workdir stays on the machine that trained).  Returns the number of rows copied."""
-  src = os.path.join(workdir, "metrics.jsonl")
-  if not os.path.isfile(src):
-    return 0
-  keep = []
-  with open(src) as f:
-    for line in f:
-      try:
-        row = json.loads(line)
-      except ValueError:
-        continue  # a line cut by a killed run
-      if isinstance(row, dict) and int(row.get("step", 0)) <= step:
-        keep.append(json.dumps(row))
-  tmp = os.path.join(out_dir, "metrics.jsonl.partial")
-  with open(tmp, "w") as f:
-    f.write("".join(k + "\n" for k in keep))
-  os.replace(tmp, os.path.join(out_dir, "metrics.jsonl"))
-  return len(keep)
-
-
 def cmd_export_model(args) -> int:
   """A trained model's parameters and batch statistics (no optimizer state) as a model folder
   (model.json with the config and a data card, params/), as shipped in the package; with
@@ -87,7 +64,9 @@ def cmd_export_model(args) -> int:
                                  step=args.step)
     except ValueError as e:
       raise InputError(args.checkpoint, str(e)) from None
-    log_rows = _carry_metrics_log(args.checkpoint, args.output, s)
+    from jaxskel.train.metrics_log import carry_log
+
+    log_rows = carry_log(args.checkpoint, args.output, s)
     print(f"wrote the train state of step {s} to {args.output} "
           f"({_folder_size(args.output) / 2**20:.2f} MiB); "
           f"resume it anywhere with --cfg.train.resume_from={args.output}"

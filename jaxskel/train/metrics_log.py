@@ -42,21 +42,40 @@ class MetricsWriter:
     last checkpoint)."""
     if not os.path.exists(self.path) or jax.process_index() != 0:
       return
-    keep = []
-    with open(self.path) as f:
-      for line in f:
-        try:
-          if json.loads(line)["step"] <= step:
-            keep.append(line)
-        except (json.JSONDecodeError, KeyError):
-          continue
     from jaxskel.io import atomic
 
-    atomic.write_text(self.path, "".join(keep))
+    atomic.write_text(self.path, "".join(_lines_up_to(self.path, step)))
 
   def close(self):
     if self.tb is not None:
       self.tb.close()
+
+
+def _lines_up_to(path: str, step: int) -> list[str]:
+  """The log's lines of steps up to `step`; a line cut by a killed run is dropped."""
+  keep = []
+  with open(path) as f:
+    for line in f:
+      try:
+        if json.loads(line)["step"] <= step:
+          keep.append(line)
+      except (json.JSONDecodeError, KeyError, TypeError):
+        continue
+  return keep
+
+
+def carry_log(workdir: str, out_dir: str, step: int) -> int:
+  """Copies a workdir's log, up to `step`, into `out_dir` (beside a carried train state, so
+  that the run's curve travels with the state committed to a repository).  Returns the number
+  of lines copied (0 where the workdir has no log)."""
+  src = os.path.join(workdir, "metrics.jsonl")
+  if not os.path.isfile(src):
+    return 0
+  from jaxskel.io import atomic
+
+  keep = _lines_up_to(src, step)
+  atomic.write_text(os.path.join(out_dir, "metrics.jsonl"), "".join(keep))
+  return len(keep)
 
 
 def read_metrics(workdir: str) -> list[dict]:

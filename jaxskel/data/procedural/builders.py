@@ -593,9 +593,9 @@ def _blob_extras(b: _Builder, js: list[int], widths, edges, bh: float, depth: fl
       length, rb = r.uniform(0.15, 0.5), r.uniform(0.03, 0.07)
       v, f, _ = _tube([base - d * rb * 2.0, base + d * length], [rb, rb * 0.12], sections=6)
       b.rigid_mesh(top, v, f)
-  if u[2] < BLOB_EXTRAS["cactus_arms"] and n >= 2:
+  if u[2] < BLOB_EXTRAS["cactus_arms"]:
     out["cactus_arms"] = True
-    i = min(n - 1, max(0, int(n * u[5])))     # the part the arms grow from
+    i = int(n * u[5])                         # the part the arms grow from
     y = float(edges[i] + bh * r.uniform(0.3, 0.6))
     wm = float(widths[i])
     ra = wm * r.uniform(0.15, 0.25)
