@@ -3,7 +3,11 @@
 Take the voxel with the highest probability, emit a joint there, multiply the map by
 ``1 - exp(-|x - x_joint|² / 2σ²)`` (an isotropic Gaussian decay centred on it, σ = 4.5 voxels in
 the paper; the authors' code used 15), and repeat until no voxel exceeds the threshold
-(t = 0.013).  `soft_nms` runs a fixed maximum number of iterations under `jax.lax.while_loop`
+(t = 0.013).  Optionally (`NMSConfig.depth_scale` > 0) the σ of each emitted joint grows with
+its depth inside the shape, σ_j = max(σ, depth_scale · depth_j) voxels (depth: the distance to
+the surface, from the signed distance): joints deep in a thick part (a blob's body, a torso)
+are farther apart than joints in a thin one (fingers), so one σ either splits a thick part's
+broad ridge of probability into a row of peaks or merges neighbouring fingers.  `soft_nms` runs a fixed maximum number of iterations under `jax.lax.while_loop`
 and returns positions, scores and a validity mask; `soft_nms_numpy` is the plain loop it is
 tested against.  Ties are broken by the lowest flat index (x-major), in both.
 """
@@ -24,17 +28,29 @@ Array = jax.Array
 @dataclasses.dataclass(frozen=True)
 class NMSConfig:
   """sigma: decay standard deviation in voxels.  threshold: stop below this probability.
-  max_joints: fixed output size (the loop stops early when the map is exhausted)."""
+  max_joints: fixed output size (the loop stops early when the map is exhausted).
+  depth_scale: each joint's σ is max(sigma, depth_scale × its depth in voxels); 0 (the
+  paper's constant σ) needs no depth map."""
 
   sigma: float = 4.5
   threshold: float = 0.013
   max_joints: int = 256
+  depth_scale: float = 0.0
+
+  def __post_init__(self):
+    for name in ("sigma", "threshold", "depth_scale"):
+      v = getattr(self, name)
+      if not np.isfinite(v) or v < 0 or (name == "sigma" and v == 0):
+        raise ValueError(f"NMSConfig.{name} must be finite and {'>' if name == 'sigma' else '≥'}"
+                         f" 0, got {v}")
 
 
-def _soft_nms(prob: Array, inv: Array, threshold: Array, *, max_joints: int
-              ) -> tuple[Array, Array, Array]:
-  """The loop; `inv` = 1/(2σ²) and `threshold` are float32 scalars (traced under jit)."""
+def _soft_nms(prob: Array, depth: Array, sigma: Array, scale: Array, threshold: Array, *,
+              max_joints: int) -> tuple[Array, Array, Array]:
+  """The loop; `sigma`, `scale` (depth_scale) and `threshold` are float32 scalars (traced
+  under jit), `depth` a float32 map of prob's shape."""
   prob = jnp.asarray(prob, jnp.float32)
+  depth = jnp.asarray(depth, jnp.float32).reshape(-1)
   shape = prob.shape
   axes = [jnp.arange(n, dtype=jnp.float32) for n in shape]
   m = max_joints
@@ -49,6 +65,8 @@ def _soft_nms(prob: Array, inv: Array, threshold: Array, *, max_joints: int
     idx = jnp.stack(jnp.unravel_index(flat, shape)).astype(jnp.int32)
     s = p.reshape(-1)[flat]
     c = idx.astype(jnp.float32)
+    sj = jnp.maximum(sigma, scale * depth[flat])
+    inv = 1.0 / (2.0 * sj * sj)
     # The Gaussian is separable: exp(-(dx² + dy² + dz²)/2σ²) = gx ⊗ gy ⊗ gz.
     gx, gy, gz = (jnp.exp(-(a - ci) ** 2 * inv) for a, ci in zip(axes, c))
     decay = 1.0 - gx[:, None, None] * gy[None, :, None] * gz[None, None, :]
@@ -60,40 +78,51 @@ def _soft_nms(prob: Array, inv: Array, threshold: Array, *, max_joints: int
   return pos, score, valid
 
 
-# Compiled once per (map shape, max_joints): σ and the threshold are traced, so a grid over
-# them (`jaxskel tune`) reuses one compilation.
+# Compiled once per (map shape, max_joints): σ, the depth scale and the threshold are traced,
+# so a grid over them (`jaxskel tune`) reuses one compilation.
 _soft_nms_compiled = aot.jit(_soft_nms, static_argnames=("max_joints",))
 
 
-def _traced_scalars(cfg: NMSConfig) -> tuple[np.float32, np.float32]:
-  """(1/(2σ²), threshold) rounded to float32 once, on the host, as the map's dtype needs."""
-  return np.float32(1.0 / (2.0 * cfg.sigma ** 2)), np.float32(cfg.threshold)
+def _inputs(prob, depth, cfg: NMSConfig) -> tuple:
+  """(depth map, σ, depth scale, threshold), the scalars rounded to float32 once on the host;
+  a depth map is required when ``cfg.depth_scale`` > 0 (zeros stand in otherwise)."""
+  shape = np.shape(prob)
+  if depth is None:
+    if cfg.depth_scale > 0:
+      raise ValueError("NMSConfig.depth_scale > 0 needs a depth map (voxels inside the shape)")
+    depth = np.zeros(shape, np.float32)
+  elif np.shape(depth) != shape:
+    raise ValueError(f"depth map of shape {np.shape(depth)} for a probability map of {shape}")
+  return (depth, np.float32(cfg.sigma), np.float32(cfg.depth_scale), np.float32(cfg.threshold))
 
 
-def soft_nms(prob: Array, *, cfg: NMSConfig = NMSConfig()) -> tuple[Array, Array, Array]:
-  """prob (X, Y, Z) → (positions (M, 3) int32 voxel indices, scores (M,), valid (M,) bool)."""
-  inv, threshold = _traced_scalars(cfg)
-  return _soft_nms(prob, inv, threshold, max_joints=cfg.max_joints)
+def soft_nms(prob: Array, *, cfg: NMSConfig = NMSConfig(), depth: Array | None = None
+             ) -> tuple[Array, Array, Array]:
+  """prob (X, Y, Z) → (positions (M, 3) int32 voxel indices, scores (M,), valid (M,) bool).
+  depth: (X, Y, Z) depth inside the shape in voxels (needed for ``cfg.depth_scale`` > 0)."""
+  return _soft_nms(prob, *_inputs(prob, depth, cfg), max_joints=cfg.max_joints)
 
 
-def soft_nms_jit(prob: Array, *, cfg: NMSConfig = NMSConfig()) -> tuple[Array, Array, Array]:
+def soft_nms_jit(prob: Array, *, cfg: NMSConfig = NMSConfig(), depth: Array | None = None
+                 ) -> tuple[Array, Array, Array]:
   """`soft_nms`, jitted: one compilation per map shape and ``cfg.max_joints``."""
-  inv, threshold = _traced_scalars(cfg)
-  return _soft_nms_compiled(prob, inv, threshold, max_joints=cfg.max_joints)
+  return _soft_nms_compiled(prob, *_inputs(prob, depth, cfg), max_joints=cfg.max_joints)
 
 
-def soft_nms_numpy(prob: np.ndarray, *, cfg: NMSConfig = NMSConfig()
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def soft_nms_numpy(prob: np.ndarray, *, cfg: NMSConfig = NMSConfig(),
+                   depth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
   """The reference loop: (positions (K, 3), scores (K,)) for the K joints found."""
   p = np.asarray(prob, np.float32).copy()
+  d = np.zeros(p.shape, np.float32) if depth is None else np.asarray(depth, np.float32)
   axes = [np.arange(n, dtype=np.float32) for n in p.shape]
   pos, scores = [], []
-  inv = np.float32(1.0 / (2.0 * cfg.sigma ** 2))
   while len(pos) < cfg.max_joints and p.max() > cfg.threshold:
     flat = int(np.argmax(p))
     idx = np.array(np.unravel_index(flat, p.shape))
     pos.append(idx)
     scores.append(p.reshape(-1)[flat])
+    sj = max(np.float32(cfg.sigma), np.float32(cfg.depth_scale) * d.reshape(-1)[flat])
+    inv = np.float32(1.0) / (np.float32(2.0) * sj * sj)
     gx, gy, gz = (np.exp(-(a - np.float32(c)) ** 2 * inv) for a, c in zip(axes, idx))
     p = p * (np.float32(1.0) - gx[:, None, None] * gy[None, :, None] * gz[None, None, :])
   return np.asarray(pos, np.int64).reshape(-1, 3), np.asarray(scores, np.float32)

@@ -115,7 +115,8 @@ def voxel_skeleton(joint_prob: np.ndarray, bone_prob: np.ndarray, mask: np.ndarr
                    centroid: np.ndarray, plane: symmetry.Plane | None = None,
                    nms_cfg: nms.NMSConfig = nms.NMSConfig(),
                    mst_cfg: mst.MSTConfig = mst.MSTConfig(),
-                   mirror_tolerance: float = MIRROR_TOLERANCE
+                   mirror_tolerance: float = MIRROR_TOLERANCE,
+                   depth: np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
   """(joints (K, 3) float64 voxel indices, parents (K,), scores (K,), root index).
 
@@ -123,9 +124,10 @@ def voxel_skeleton(joint_prob: np.ndarray, bone_prob: np.ndarray, mask: np.ndarr
   across it and the tree's edge costs averaged with their mirror images; then the MST over
   `bone_prob` rooted at the joint nearest `centroid` (voxel coordinates).  No joint above the
   threshold: one joint at `centroid` (parents [-1], score 0, root 0) and a `PredictionWarning`
-  (attributed to the caller's caller, i.e. the user of `skeleton_from_maps`)."""
+  (attributed to the caller's caller, i.e. the user of `skeleton_from_maps`).  depth: voxels
+  inside the shape (`depth_map`), needed when ``nms_cfg.depth_scale`` > 0."""
   mask = np.asarray(mask, bool)
-  pos, score, valid = nms.soft_nms_jit(joint_prob * mask, cfg=nms_cfg)
+  pos, score, valid = nms.soft_nms_jit(joint_prob * mask, cfg=nms_cfg, depth=depth)
   valid = np.asarray(valid)
   pos, score = np.asarray(pos)[valid], np.asarray(score)[valid]
   if len(pos) == 0:
@@ -141,6 +143,12 @@ def voxel_skeleton(joint_prob: np.ndarray, bone_prob: np.ndarray, mask: np.ndarr
   return joints, parents, score, root
 
 
+def depth_map(volume) -> np.ndarray:
+  """Each voxel's depth inside the shape in voxels (its signed distance, negated, clipped at
+  0): what `nms.NMSConfig.depth_scale` scales."""
+  return (np.maximum(-volume.sdf, 0.0) / np.float32(volume.voxel_size)).astype(np.float32)
+
+
 def skeleton_from_maps(joint_prob: np.ndarray, bone_prob: np.ndarray, volume, *,
                        centroid_input: np.ndarray, plane: symmetry.Plane | None,
                        cfg: PredictConfig = PredictConfig()) -> Skeleton:
@@ -151,7 +159,8 @@ def skeleton_from_maps(joint_prob: np.ndarray, bone_prob: np.ndarray, volume, *,
   joints, parents, scores, root = voxel_skeleton(
       joint_prob, bone_prob, volume.mask, centroid=centroid_vox,
       plane=None if plane is None else voxel_plane(plane, volume), nms_cfg=cfg.nms,
-      mst_cfg=cfg.mst, mirror_tolerance=cfg.mirror_tolerance)
+      mst_cfg=cfg.mst, mirror_tolerance=cfg.mirror_tolerance,
+      depth=depth_map(volume) if cfg.nms.depth_scale > 0 else None)
   # Every soft-NMS joint scores above the threshold; the empty-map fallback scores 0.
   if len(joints) == 1 and not scores[0] > np.float32(cfg.nms.threshold):
     return Skeleton(centroid_input[None], [-1], ("root",), np.zeros(1))

@@ -7,8 +7,8 @@ effect of the vertex-density bandwidth (the paper's 10 × mean edge length) on t
 Work is shared across the grid: per character and bandwidth the features, the symmetry plane,
 the encoder activations and the reference shape diameters are computed once; per granularity
 the probability maps (symmetrised as `predict` does, `postprocess.symmetrize_maps`) once;
-only soft-NMS (compiled once for the whole grid: σ and the threshold are traced), the MST and
-the metrics run per (σ, threshold), through `postprocess.skeleton_from_maps` as in `predict`.
+only soft-NMS (compiled once for the whole grid: σ, the depth scale and the threshold are
+traced), the MST and the metrics run per (σ, threshold, depth scale), through `postprocess.skeleton_from_maps` as in `predict`.
 
     rows = tune(characters, model=model, grid=TuneGrid())
     best = best_row(rows, metric="cd_joint")
@@ -41,12 +41,13 @@ class TuneGrid:
   thresholds: tuple[float, ...] = (0.005, 0.013, 0.03, 0.06)
   controls: tuple[float | str, ...] = (0.0, 0.02, 0.05, 0.1)  # "auto" too (model.control_auto)
   bandwidths: tuple[float, ...] = (10.0,)
+  depth_scales: tuple[float, ...] = (0.0,)  # `nms.NMSConfig.depth_scale`; 0: constant σ
 
   def __post_init__(self):
-    for name in ("sigmas", "thresholds", "controls", "bandwidths"):
+    for name in ("sigmas", "thresholds", "controls", "bandwidths", "depth_scales"):
       if not getattr(self, name):
         raise JaxskelError(f"tune: no {name} to try")
-    for name in ("sigmas", "thresholds", "bandwidths"):
+    for name in ("sigmas", "thresholds", "bandwidths", "depth_scales"):
       values = getattr(self, name)
       if any(not np.isfinite(v) or v < 0 for v in values):
         raise JaxskelError(f"tune: {name} must be finite and ≥ 0, got {values}")
@@ -61,10 +62,10 @@ class TuneGrid:
   @property
   def size(self) -> int:
     return (len(self.sigmas) * len(self.thresholds) * len(self.controls)
-            * len(self.bandwidths))
+            * len(self.bandwidths) * len(self.depth_scales))
 
 
-KEYS = ("bandwidth", "control", "sigma", "threshold")
+KEYS = ("bandwidth", "control", "sigma", "threshold", "depth_scale")
 
 
 def tune(characters: Iterable[tuple[str, Mesh, Skeleton]], *, model: predict.LoadedModel,
@@ -72,8 +73,8 @@ def tune(characters: Iterable[tuple[str, Mesh, Skeleton]], *, model: predict.Loa
          base: postprocess.PredictConfig = postprocess.PredictConfig(),
          log: Callable[[str], None] | None = None) -> list[dict]:
   """Mean metrics over `characters` ((name, mesh, reference skeleton) triples) for every grid
-  point.  Returns rows {bandwidth, control, sigma, threshold, joints (mean predicted count),
-  *metrics.COLUMNS}, in grid order."""
+  point.  Returns rows {bandwidth, control, sigma, threshold, depth_scale, joints (mean
+  predicted count), *metrics.COLUMNS}, in grid order."""
   from jaxskel import features
 
   log = log or (lambda m: None)
@@ -93,23 +94,23 @@ def tune(characters: Iterable[tuple[str, Mesh, Skeleton]], *, model: predict.Loa
       for c in grid.controls:
         jp, bp = predict.probability_maps(model, volume, c, encoded=encoded)
         jp, bp = postprocess.symmetrize_maps(jp, bp, plane=plane, volume=volume)
-        for s, t in itertools.product(grid.sigmas, grid.thresholds):
+        for s, t, k in itertools.product(grid.sigmas, grid.thresholds, grid.depth_scales):
           cfg = dataclasses.replace(base, nms=dataclasses.replace(base.nms, sigma=s,
-                                                                  threshold=t))
+                                                                  threshold=t, depth_scale=k))
           with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # an empty map: one joint, counted
             sk = postprocess.skeleton_from_maps(jp, bp, volume, plane=plane, cfg=cfg,
                                                 centroid_input=mesh.vertices.mean(0))
           m = metrics.evaluate(sk, ref, mesh, ref_diameter=diam)
-          per_point.setdefault((bw, c, s, t), []).append({**m, "joints": sk.num_joints})
+          per_point.setdefault((bw, c, s, t, k), []).append({**m, "joints": sk.num_joints})
     log(f"{name}: done ({count})")
   if not per_point:
     raise JaxskelError("tune: no characters")
   rows = []
-  for bw, c, s, t in itertools.product(grid.bandwidths, grid.controls, grid.sigmas,
-                                       grid.thresholds):
-    rs = per_point[(bw, c, s, t)]
-    rows.append({"bandwidth": bw, "control": c, "sigma": s, "threshold": t,
+  for bw, c, s, t, k in itertools.product(grid.bandwidths, grid.controls, grid.sigmas,
+                                          grid.thresholds, grid.depth_scales):
+    rs = per_point[(bw, c, s, t, k)]
+    rows.append({"bandwidth": bw, "control": c, "sigma": s, "threshold": t, "depth_scale": k,
                  "joints": float(np.mean([r["joints"] for r in rs])),
                  **{k: float(np.mean([r[k] for r in rs])) for k in metrics.COLUMNS},
                  "characters": len(rs)})

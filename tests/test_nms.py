@@ -11,15 +11,17 @@ from jaxskel.nms import NMSConfig
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_matches_numpy_on_random_maps(seed):
+@pytest.mark.parametrize("with_depth", [False, True])
+def test_matches_numpy_on_random_maps(seed, with_depth):
   rng = np.random.default_rng(seed)
   shape = tuple(rng.integers(8, 20, size=3))
   prob = gaussian_filter(rng.uniform(size=shape), 1.5)
   prob = (prob - prob.min()) / (prob.max() - prob.min()) * rng.uniform(0.2, 1.0)
+  depth = (rng.uniform(0, 6, size=shape).astype(np.float32) if with_depth else None)
   cfg = NMSConfig(sigma=float(rng.uniform(1.5, 5.0)), threshold=float(rng.uniform(0.03, 0.15)),
-                  max_joints=64)
-  ref_pos, ref_score = nms.soft_nms_numpy(prob, cfg=cfg)
-  pos, score, valid = nms.soft_nms_jit(prob, cfg=cfg)
+                  max_joints=64, depth_scale=float(rng.uniform(0.3, 1.0)) if with_depth else 0.)
+  ref_pos, ref_score = nms.soft_nms_numpy(prob, cfg=cfg, depth=depth)
+  pos, score, valid = nms.soft_nms_jit(prob, cfg=cfg, depth=depth)
   k = int(valid.sum())
   assert k == len(ref_pos) > 0
   assert not np.any(np.asarray(valid)[k:])
@@ -42,8 +44,34 @@ def test_known_peaks_and_stopping():
   assert int(np.asarray(capped[2]).sum()) == 7
 
 
+def test_depth_scale_widens_the_decay_of_deep_joints():
+  """A ridge of equal probability along x: with a constant σ of 1.5 voxels soft-NMS takes a
+  row of peaks (one every few voxels); where the ridge runs 8 voxels deep and depth_scale is
+  0.5, each peak's σ is 4 and the peaks are as far apart as σ 4 alone gives, while in a thin
+  part (depth 1: σ stays 1.5) the row is unchanged."""
+  prob = np.zeros((40, 9, 9), np.float32)
+  prob[:, 4, 4] = 0.6
+  row = lambda cfg, d=None: np.asarray(nms.soft_nms_numpy(prob, cfg=cfg, depth=d)[0])[:, 0]
+  flat = NMSConfig(sigma=1.5, threshold=0.15)
+  deep = np.full(prob.shape, 8.0, np.float32)
+  thin = np.full(prob.shape, 1.0, np.float32)
+  scaled = NMSConfig(sigma=1.5, threshold=0.15, depth_scale=0.5)
+  wide = row(NMSConfig(sigma=4.0, threshold=0.15))
+  assert len(row(flat)) > 2 * len(wide)
+  np.testing.assert_array_equal(row(scaled, deep), wide)
+  np.testing.assert_array_equal(row(scaled, thin), row(flat))
+  pos, _, valid = nms.soft_nms_jit(prob, cfg=scaled, depth=deep)
+  np.testing.assert_array_equal(np.sort(np.asarray(pos)[np.asarray(valid)][:, 0]), np.sort(wide))
+  with pytest.raises(ValueError, match="needs a depth map"):
+    nms.soft_nms_jit(prob, cfg=scaled)
+  with pytest.raises(ValueError, match="shape"):
+    nms.soft_nms_jit(prob, cfg=scaled, depth=deep[:-1])
+  with pytest.raises(ValueError, match="depth_scale"):
+    NMSConfig(depth_scale=-1.0)
+
+
 def test_sigma_and_threshold_do_not_recompile(monkeypatch):
-  """σ and the threshold are traced: a 3 × 3 grid over them at one max_joints traces the loop
+  """σ, the depth scale and the threshold are traced: a 3 × 3 grid over them at one max_joints traces the loop
   once; another max_joints (a static size) once more.  Every point still equals the loop.
   (The jit under `aot.jit`, with no programs kept on disk, whatever an earlier test set.)"""
   monkeypatch.setenv("JAXSKEL_EXPORT_CACHE", "0")
@@ -52,11 +80,12 @@ def test_sigma_and_threshold_do_not_recompile(monkeypatch):
   jitted = nms._soft_nms_compiled.jitted
   jitted.clear_cache()
   assert jitted._cache_size() == 0
-  for sigma in (1.5, 2.5, 4.0):
+  depth = np.random.default_rng(8).uniform(0, 5, size=prob.shape).astype(np.float32)
+  for sigma, scale in ((1.5, 0.0), (2.5, 0.7), (4.0, 0.3)):
     for threshold in (0.05, 0.2, 0.6):
-      cfg = NMSConfig(sigma=sigma, threshold=threshold, max_joints=16)
-      pos, score, valid = nms.soft_nms_jit(prob, cfg=cfg)
-      ref_pos, ref_score = nms.soft_nms_numpy(prob, cfg=cfg)
+      cfg = NMSConfig(sigma=sigma, threshold=threshold, max_joints=16, depth_scale=scale)
+      pos, score, valid = nms.soft_nms_jit(prob, cfg=cfg, depth=depth)
+      ref_pos, ref_score = nms.soft_nms_numpy(prob, cfg=cfg, depth=depth)
       k = int(np.asarray(valid).sum())
       assert k == len(ref_pos)
       np.testing.assert_array_equal(np.asarray(pos)[:k], ref_pos)

@@ -149,6 +149,44 @@ def test_predict_tune_and_voxel_skeleton_agree(tiny_model, monkeypatch):
   assert seen[0].names == sk.names
 
 
+def test_depth_map_is_the_distance_to_the_surface_in_voxels():
+  """On a sphere of radius 0.5 (normalised: longest side 1) the depth of the voxel nearest its
+  centre is 0.5 / voxel size, up to the voxel's offset; zero outside; and skeleton_from_maps
+  with a depth scale emits the joints the NMS gives with that depth map."""
+  import trimesh
+
+  from jaxskel import features
+
+  sphere = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
+  volume = features.extract(np.asarray(sphere.vertices), np.asarray(sphere.faces),
+                            cfg=features.FeatureConfig(resolution=GRID))
+  depth = postprocess.depth_map(volume)
+  centre = volume.normalised_to_index(np.array([[0.0, 0.5, 0.0]]))[0]
+  c = np.round(centre).astype(int)
+  expected = (0.5 - np.linalg.norm(volume.index_to_normalised(c[None])[0] - [0, 0.5, 0])
+              ) / volume.voxel_size
+  assert depth[tuple(c)] == pytest.approx(expected, abs=0.15)
+  assert depth.min() == 0.0 and np.all(depth[~volume.interior] == 0)
+  idx = np.argwhere(volume.interior)
+  r = np.linalg.norm(volume.index_to_normalised(idx) - [0, 0.5, 0], axis=1)
+  np.testing.assert_allclose(depth[tuple(idx.T)], (0.5 - r) / volume.voxel_size, atol=0.3)
+  # A joint map falling slowly from the centre: the joints soft-NMS takes with that depth map,
+  # fewer than with a constant σ.
+  grid_idx = np.stack(np.meshgrid(*[np.arange(GRID)] * 3, indexing="ij"), -1)
+  jp = np.where(volume.mask, 0.6 - 0.005 * np.linalg.norm(grid_idx - centre, axis=-1),
+                0.0).astype(np.float32)
+  bp = np.full_like(jp, 0.5)
+  cfg = inference.PredictConfig(nms=NMSConfig(sigma=1.5, threshold=0.15, max_joints=64,
+                                              depth_scale=0.5))
+  sk = postprocess.skeleton_from_maps(jp, bp, volume, centroid_input=sphere.vertices.mean(0),
+                                      plane=None, cfg=cfg)
+  ref, _ = nms.soft_nms_numpy(jp * volume.mask, cfg=cfg.nms, depth=depth)
+  np.testing.assert_allclose(sk.joints, volume.index_to_input(ref.astype(float)))
+  flat, _ = nms.soft_nms_numpy(jp * volume.mask, cfg=NMSConfig(sigma=1.5, threshold=0.15,
+                                                               max_joints=256))
+  assert len(ref) < len(flat) < 256
+
+
 def test_skeleton_from_maps_fallback_is_at_the_input_centroid(tiny_model):
   mesh, _ = capsule_humanoid(sections=8)
   pred = inference.predict(mesh, model=tiny_model, cfg=inference.PredictConfig(

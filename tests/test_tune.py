@@ -27,14 +27,15 @@ def tiny_model():
 def test_grid_points_equal_direct_predictions(tiny_model):
   mesh, ref = capsule_humanoid(sections=8)
   base = predict.PredictConfig(nms=nms.NMSConfig(max_joints=10))
-  grid = tune.TuneGrid(sigmas=(3.0, 6.0), thresholds=(0.013, 0.5), controls=(0.02, 0.4))
+  grid = tune.TuneGrid(sigmas=(3.0, 6.0), thresholds=(0.013, 0.5), controls=(0.02, 0.4),
+                       depth_scales=(0.0, 1.0))
   rows = tune.tune([("h", mesh, ref)], model=tiny_model, grid=grid, base=base)
-  assert len(rows) == grid.size == 8
-  assert [tuple(r[k] for k in tune.KEYS) for r in rows[:2]] == [(10.0, 0.02, 3.0, 0.013),
-                                                                (10.0, 0.02, 3.0, 0.5)]
-  for r in (rows[0], rows[-1]):
-    cfg = dataclasses.replace(base, nms=dataclasses.replace(base.nms, sigma=r["sigma"],
-                                                            threshold=r["threshold"]))
+  assert len(rows) == grid.size == 16
+  assert [tuple(r[k] for k in tune.KEYS) for r in rows[:3]] == [
+      (10.0, 0.02, 3.0, 0.013, 0.0), (10.0, 0.02, 3.0, 0.013, 1.0), (10.0, 0.02, 3.0, 0.5, 0.0)]
+  for r in (rows[0], rows[1], rows[-1]):
+    cfg = dataclasses.replace(base, nms=dataclasses.replace(
+        base.nms, sigma=r["sigma"], threshold=r["threshold"], depth_scale=r["depth_scale"]))
     with warnings.catch_warnings():
       warnings.simplefilter("ignore", UserWarning)  # an empty map: a one-joint skeleton
       pred = predict.predict(mesh, model=tiny_model, control=r["control"], cfg=cfg)
@@ -90,9 +91,12 @@ def test_cli_tune_writes_the_table(tiny_model, tmp_path, capsys):
   predict.export_model(tiny_model, model_dir, card={})
   out = tmp_path / "tune.csv"
   assert cli.main(["tune", "--data", str(data), "--checkpoint", str(model_dir), "-o", str(out),
-                   "--sigmas", "3,5", "--thresholds", "0.013", "--controls", "0.02"]) == 0
+                   "--sigmas", "3,5", "--thresholds", "0.013", "--controls", "0.02",
+                   "--depth-scales", "0,0.5"]) == 0
   lines = out.read_text().splitlines()
-  assert len(lines) == 3 and lines[0].startswith("bandwidth,control,sigma,threshold,joints")
+  assert len(lines) == 5 and lines[0].startswith(
+      "bandwidth,control,sigma,threshold,depth_scale,joints")
+  assert [line.split(",")[4] for line in lines[1:]] == ["0.0", "0.5", "0.0", "0.5"]
   assert "best cd_joint" in capsys.readouterr().out
   assert cli.main(["tune", "--data", str(data), "--checkpoint", str(model_dir), "-o", str(out),
                    "--controls", "0.02,2"]) == 2

@@ -149,8 +149,8 @@ def cmd_tune(args) -> int:
   distinct_outputs(args.output, md)
   working_on(args, path)
   model = inference.load_model(path)
-  given = {k: getattr(args, k) for k in ("sigmas", "thresholds", "controls", "bandwidths")
-           if getattr(args, k) is not None}
+  given = {k: getattr(args, k) for k in ("sigmas", "thresholds", "controls", "bandwidths",
+                                     "depth_scales") if getattr(args, k) is not None}
   grid = tune.TuneGrid(**given)  # the rest: TuneGrid's defaults
   if args.limit is not None and args.limit < 1:
     raise JaxskelError(f"--limit must be at least 1, got {args.limit}")
@@ -220,6 +220,9 @@ def add_tune(sub, common) -> None:
   p.add_argument("--bandwidths", type=floats, default=None,
                  help="vertex-density bandwidths in mean edge lengths; each recomputes the "
                  "features (default 10, the paper's)")
+  p.add_argument("--depth-scales", type=floats, default=None, help="soft-NMS depth scales: "
+                 "a joint's σ is max(σ, scale × its depth inside the shape in voxels) "
+                 "(default 0: constant σ)")
   p.add_argument("--metric", default="cd_joint", help="the metric that picks the best point")
   p.add_argument("--limit", type=int, default=None, help="the first N characters only")
   p.set_defaults(run=cmd_tune)
