@@ -12,7 +12,7 @@ import functools
 import os
 import sys
 import time
-from typing import Any
+from typing import Any, Sequence
 
 import jax
 import numpy as np
@@ -115,6 +115,36 @@ def load_model(path: str | os.PathLike, *, step: int | None = None) -> LoadedMod
     raise InputError(path, f"checkpoint {s} is not a jaxskel train state")
   return LoadedModel(state["params"], state["batch_stats"], cfg.model, tuple(cfg.data.channels),
                      f"{ck}@{s}")
+
+
+def average_models(models: Sequence[LoadedModel]) -> LoadedModel:
+  """The uniform mean of several models' parameters and batch statistics (checkpoint
+  averaging: points along one training trajectory, or runs warm-started from each other).
+  Every model must have the same config, input channels and parameter tree; the mean is taken
+  in float32 and cast back to each array's dtype.  The card is the last model's."""
+  models = list(models)
+  if not models:
+    raise JaxskelError("average_models: no models")
+  first = models[0]
+  for m in models[1:]:
+    if m.cfg != first.cfg or tuple(m.channels) != tuple(first.channels):
+      raise JaxskelError(f"average_models: {m.source} has another config than {first.source}")
+    for part in ("params", "batch_stats"):
+      a, b = getattr(first, part), getattr(m, part)
+      if (jax.tree.structure(a) != jax.tree.structure(b)
+          or jax.tree.map(np.shape, a) != jax.tree.map(np.shape, b)):
+        raise JaxskelError(f"average_models: {m.source}'s {part} differ in layout from "
+                           f"{first.source}'s")
+
+  def mean(*xs):
+    x0 = np.asarray(xs[0])
+    return (np.sum([np.asarray(x, np.float32) for x in xs], axis=0, dtype=np.float32)
+            / np.float32(len(xs))).astype(x0.dtype)
+
+  return dataclasses.replace(
+      models[-1], params=jax.tree.map(mean, *[m.params for m in models]),
+      batch_stats=jax.tree.map(mean, *[m.batch_stats for m in models]),
+      source="mean of " + ", ".join(m.source for m in models))
 
 
 def _config_of(path: str, what: str, make):

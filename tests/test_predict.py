@@ -13,6 +13,7 @@ import pytest
 
 import jaxskel as jsk
 from jaxskel import cli, features, inference as predict, model as model_lib, nms
+from jaxskel.errors import JaxskelError
 from jaxskel.examples import capsule_humanoid
 
 GRID = 24
@@ -168,7 +169,57 @@ def test_the_model_card_sets_the_tuned_post_processing(exported, humanoid, tmp_p
   cfg = predict.model_config(tuned)
   assert cfg.control == 0.3 and cfg.nms.sigma == 3.0 and cfg.nms.threshold == 0.05
   assert cfg.nms.max_joints == predict.PredictConfig().nms.max_joints
+  assert cfg.nms.depth_scale == 0.0  # a card without one: constant σ
   assert predict.model_config(m) == predict.PredictConfig()  # no card: the paper's values
+  predict.export_model(m, tmp_path / "deep", card={"nms": {"sigma": 1.5, "threshold": 0.15,
+                                                            "depth_scale": 0.3}})
+  assert predict.model_config(predict.load_model(tmp_path / "deep")).nms == nms.NMSConfig(
+      sigma=1.5, threshold=0.15, depth_scale=0.3)
   pred = jsk.predict(mesh, model=tuned, volume=volume)
   assert pred.control == 0.3
   assert jsk.predict(mesh, model=tuned, control=0.1, reuse=pred).control == 0.1
+
+
+def test_average_models_is_the_mean_of_every_array(exported, tmp_path, capsys):
+  """Checkpoint averaging: every parameter and batch statistic of the mean of three models is
+  the NumPy mean of theirs (float32), the mean of one model repeated is that model, and the
+  CLI's `export-model --average` writes the same arrays; another config is refused."""
+  m, path = exported
+  others = []
+  for seed in (5, 6):
+    p, s = model_lib.init(jax.random.key(seed), cfg=CFG)
+    others.append(predict.LoadedModel(p, jax.tree_util.tree_map(lambda x: x * 0.5 + seed, s),
+                                      CFG, (0, 1, 2, 3, 4), f"seed {seed}"))
+  avg = predict.average_models([m, *others])
+  for part in ("params", "batch_stats"):
+    trees = [getattr(x, part) for x in (m, *others)]
+    for got, *xs in zip(*(jax.tree_util.tree_leaves(t) for t in (getattr(avg, part), *trees))):
+      want = (np.asarray(xs[0], np.float64) + np.asarray(xs[1]) + np.asarray(xs[2])) / 3
+      np.testing.assert_allclose(np.asarray(got), want, rtol=1e-6, atol=1e-7)
+      assert np.asarray(got).dtype == np.asarray(xs[0]).dtype
+  _same_tree(jax.device_get(predict.average_models([m, m]).params), jax.device_get(m.params))
+  assert avg.source == "mean of test, seed 5, seed 6"
+  dirs = []
+  for i, x in enumerate(others):
+    predict.export_model(x, tmp_path / f"o{i}", card={})
+    dirs.append(str(tmp_path / f"o{i}"))
+  out = tmp_path / "avg"
+  assert cli.main(["export-model", path, "--average", ",".join([path, *dirs]), "-o",
+                   str(out)]) == 0
+  written = predict.load_model(out)
+  _same_tree(jax.device_get((written.params, written.batch_stats)),
+             jax.device_get((avg.params, avg.batch_stats)))
+  capsys.readouterr()
+  assert cli.main(["export-model", path, "--average", "12", "-o", str(tmp_path / "x")]) == 2
+  assert "at least two" in capsys.readouterr().err
+  assert cli.main(["export-model", path, "--average", "1,2", "--step", "2", "-o",
+                   str(tmp_path / "x")]) == 2
+  assert "--average and --step" in capsys.readouterr().err
+  assert not (tmp_path / "x").exists()
+  other = model_lib.ModelConfig(grid=GRID, num_modules=1, encoder_features=(4, 6, 8),
+                                stem_features=4)
+  p1, s1 = model_lib.init(jax.random.key(1), cfg=other)
+  with pytest.raises(JaxskelError, match="another config"):
+    predict.average_models([m, predict.LoadedModel(p1, s1, other, (0, 1, 2, 3, 4), "one")])
+  with pytest.raises(JaxskelError, match="no models"):
+    predict.average_models([])

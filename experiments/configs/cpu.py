@@ -21,17 +21,18 @@ training record (what teaches the granularity input):
         --coarse 1 --workers 2 --out data/zoo-48     # generator 1.1: game-character traits
     jaxskel data build --source makehuman -n 50 --resolution 48 --augment 0 --coarse 1 \
         --workers 2 --out data/mh-48
-    jaxskel data build --source procedural --category blob -n 80 --seed 2 --resolution 48 \
-        --augment 1 --coarse 1 --workers 2 --out data/blob-48  # 2-4-joint vertical chains
+    jaxskel data build --source procedural --category blob -n 80 --seed 3 --resolution 48 \
+        --augment 1 --coarse 1 --workers 2 --out data/blob2-48  # 2-4-joint vertical chains,
+        # generator 1.2: with hats, spikes and cactus arms (session 12's fourth leg on)
 
 The granularity enters as a standardised log (``control_encoding="log"``; mean and spread of
-log g over those training records), joints outside the shape are snapped onto it in the
-targets (``targets.outside="snap"``), each skeleton template's records are drawn with weight
-1/√(its records) × (its joints)^-1 (coarse rigs, such as game blobs' bare chains, drawn more
-often) and the artist data is half of the stream (3 : 1 : 1 : 1 : 0.5 with the blobs).  Half of
-the training examples that are not coarsened copies are shown without their granularity, as the
+log g over those training records), joints outside the shape are snapped onto it in the targets
+(``targets.outside="snap"``), each skeleton template's records are drawn with weight 1/√(its
+records) × (its joints)^-1 (coarse rigs, such as game blobs' bare chains, drawn more often) and
+the artist data is three sevenths of the stream (3 : 1 : 1 : 1 : 1 with the blobs). Half of the
+training examples that are not coarsened copies are shown without their granularity, as the
 ``auto`` token (``model.control_auto``, ``train.auto_control_prob``): the shipped model's
-default, the rig the training data gives such a shape.  The run starts from the shipped model's
+default, the rig the training data gives such a shape. The run starts from the shipped model's
 parameters (``train.init_from="default"``) and may span machines:
 ``--cfg.train.resume_from=experiments/state/cpu`` carries it from the committed state.
 
@@ -53,9 +54,9 @@ def get_config(arg=None):
       targets=TargetConfig(outside="snap"),
       optim=OptimConfig(lr=3e-4, weight_decay=1e-4, schedule="cosine", warmup_steps=100,
                         grad_clip_norm=1.0),
-      data=DataConfig(dir="data/artist-48,data/proc-48,data/zoo-48,data/mh-48,data/blob-48",
+      data=DataConfig(dir="data/artist-48,data/proc-48,data/zoo-48,data/mh-48,data/blob2-48",
                       batch_size=4, max_joints=192, balance_power=0.5, rig_size_power=1.0,
-                      dir_weights=(3.0, 1.0, 1.0, 1.0, 0.5)),
+                      dir_weights=(3.0, 1.0, 1.0, 1.0, 1.0)),
       train=TrainConfig(steps=1200, eval_every=200, checkpoint_every=200, log_every=10,
                         init_from="default", auto_control_prob=0.5),
   )

@@ -7,7 +7,7 @@ import json
 import os
 
 from jaxskel.cli.common import overrides
-from jaxskel.errors import InputError
+from jaxskel.errors import InputError, JaxskelError
 
 
 def cmd_train(args) -> int:
@@ -57,6 +57,9 @@ def cmd_export_model(args) -> int:
     raise InputError(args.output, f"overlaps the model being exported ({args.checkpoint}); "
                      "export into another folder")
   if args.state:
+    if args.average:
+      raise JaxskelError("--state writes one checkpoint's train state; --average cannot be used "
+                         "with it")
     from jaxskel import checkpoint
 
     try:
@@ -73,7 +76,14 @@ def cmd_export_model(args) -> int:
           + (f"; with the run's metrics log up to that step ({log_rows} rows: "
              f"experiments/report.py --workdir {args.output} draws its curve)" if log_rows else ""))
     return 0
-  model = inference.load_model(args.checkpoint, step=args.step)
+  if args.average:
+    if args.step is not None:
+      raise JaxskelError("--average and --step: give the steps in --average")
+    model = inference.average_models(
+        [inference.load_model(path, step=step)
+         for path, step in _average_sources(args.checkpoint, args.average)])
+  else:
+    model = inference.load_model(args.checkpoint, step=args.step)
   card = {}
   if args.card:
     try:
@@ -84,6 +94,29 @@ def cmd_export_model(args) -> int:
   inference.export_model(model, args.output, card=card)
   print(f"wrote {args.output} ({_folder_size(args.output) / 2**20:.2f} MiB) from {model.source}")
   return 0
+
+
+def _average_sources(checkpoint: str, spec: str) -> list[tuple[str, int | None]]:
+  """``--average`` entries, comma-separated: STEP (of `checkpoint`), PATH@STEP (another run's
+  checkpoint) or PATH (an exported model, or a run's best checkpoint)."""
+  out = []
+  for item in (x.strip() for x in spec.split(",")):
+    if not item:
+      raise JaxskelError(f"--average: an empty entry in {spec!r}")
+    path, at, step = item.rpartition("@")
+    if not at and not step.isdigit():
+      out.append((item, None))
+      continue
+    try:
+      n = int(step)
+    except ValueError:
+      raise JaxskelError(f"--average: {item!r} is not STEP, PATH@STEP or PATH") from None
+    if n < 0:
+      raise JaxskelError(f"--average: step {n} is negative")
+    out.append((path or checkpoint, n))
+  if len(out) < 2:
+    raise JaxskelError("--average: give at least two checkpoints")
+  return out
 
 
 def add_train(sub, common) -> None:
@@ -118,6 +151,10 @@ def add_export_model(sub, common) -> None:
   p.add_argument("-o", "--output", required=True, help="output folder")
   p.add_argument("--card", default=None, help="JSON file with the data card")
   p.add_argument("--step", type=int, default=None)
+  p.add_argument("--average", default=None, metavar="STEPS", help="export the mean of several "
+                 "checkpoints' parameters and batch statistics (checkpoint averaging): "
+                 "comma-separated steps of CHECKPOINT, PATH@STEP for another run's or PATH for an "
+                 "exported model, e.g. 750,875,1000 or runs/a@1000,runs/b@500")
   p.add_argument("--state", action="store_true", help="write the whole train state (params, "
                  "batch statistics, optimizer state; the latest checkpoint unless --step) as a "
                  "checkpoints folder that --cfg.train.resume_from continues from, e.g. on "
