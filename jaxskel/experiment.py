@@ -211,6 +211,10 @@ class TrainConfig:
   (``fold_in(key(seed), step)``) and the data order.
   init_from: a model folder (``jaxskel export-model``, or the shipped one: "default") whose
   parameters and batch statistics start a new run (fresh optimizer, step 0; warm start).
+  init_partial: warm start from a model whose layout differs (another grid, whose dense
+  control map has another size; more modules): the arrays present in both with the same
+  shape are loaded, the others keep their initial values and are listed (default: every
+  array of the model must fit, else an error).
   resume_from: a checkpoints folder (or a training workdir holding one) to resume from when
   the workdir has none (a run carried across machines in the repository: params, batch
   statistics and optimizer state).
@@ -229,6 +233,7 @@ class TrainConfig:
   seed: int = 0
   val_skeletons: int = 8
   init_from: str = ""
+  init_partial: bool = False
   resume_from: str = ""
   stop_after_minutes: float = 0.0
   auto_control_prob: float = 0.0

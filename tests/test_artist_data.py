@@ -350,6 +350,21 @@ def test_stop_resume_from_a_carried_folder_and_warm_start(tiny, tmp_path):
       tiny, **{"train.steps": 1, "model.stem_features": 6, "train.init_from": str(exported)}))
   with pytest.raises(JaxskelError, match="do not match"):
     train.fit(wrong, str(tmp_path / "x"), **quiet)
+  # init_partial: the arrays that fit are loaded, the others (the stem's) start fresh.
+  partial = config.load_config(f"{CPU}:runlocal", _overrides(
+      tiny, **{"train.steps": 1, "optim.lr": 1e-12, "train.eval_every": 100,
+               "model.stem_features": 6, "train.init_from": str(exported),
+               "train.init_partial": True}))
+  train.fit(partial, str(tmp_path / "p"), **quiet)
+  p, _ = _state(tmp_path / "p", partial)
+  from flax import traverse_util
+
+  flat_p, flat_got = (traverse_util.flatten_dict(jax.device_get(x.params)) for x in (p, got))
+  same = [k for k in flat_p if k in flat_got and np.shape(flat_p[k]) == np.shape(flat_got[k])]
+  other = [k for k in flat_p if k not in same]
+  assert same and other
+  for k in same:
+    np.testing.assert_allclose(np.asarray(flat_p[k]), np.asarray(flat_got[k]), atol=1e-6)
 
 
 def test_film_conditioning_starts_as_identity_and_learns():

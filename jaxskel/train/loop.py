@@ -76,7 +76,8 @@ def fit(cfg: ExperimentConfig, workdir: str, *, log: Callable[[str], None] | Non
   if restored is None:
     state = create_state(jax.random.key(cfg.train.seed), cfg=cfg)
     if cfg.train.init_from:
-      state = warm_start(state, cfg.train.init_from, log=log)
+      state = warm_start(state, cfg.train.init_from, log=log,
+                         partial=cfg.train.init_partial)
     start = 0
     log(f"starting {cfg.name}: {model.num_params(state.params):,} parameters, "
         f"{jax.device_count()} device(s) ({jax.devices()[0].platform})")
@@ -159,11 +160,13 @@ def load_warm_start(path: str):
     raise JaxskelError(f"train.init_from: {e}") from None
 
 
-def warm_start(state: TrainState, path: str, *, log: Callable[[str], None]) -> TrainState:
+def warm_start(state: TrainState, path: str, *, log: Callable[[str], None],
+               partial: bool = False) -> TrainState:
   """`state` with parameters and batch statistics from a model folder or training workdir
   (``"default"``: the shipped model).  Every array of the loaded model must exist here with
-  the same shape; arrays only this model has (a layer added to the architecture, e.g. FiLM
-  conditioning) keep their initial values and are listed."""
+  the same shape (with `partial`, those that do not are skipped); arrays only this model has
+  (a layer added to the architecture, e.g. FiLM conditioning) keep their initial values and
+  are listed."""
   from flax import traverse_util
 
   from jaxskel import inference
@@ -179,7 +182,9 @@ def warm_start(state: TrainState, path: str, *, log: Callable[[str], None]) -> T
     old = traverse_util.flatten_dict(jax.device_get(getattr(state, part)) or {})
     new = traverse_util.flatten_dict(jax.device_get(getattr(loaded, part)) or {})
     bad = [k for k in new if k not in old or np.shape(new[k]) != np.shape(old[k])]
-    if bad:
+    if partial:
+      new = {k: v for k, v in new.items() if k not in bad}
+    elif bad:
       raise JaxskelError(f"train.init_from {path!r}: its parameters do not match this model "
                          f"({'/'.join(map(str, bad[0]))} and {len(bad) - 1} more)")
     fresh += ["/".join(map(str, k)) for k in old if k not in new]
