@@ -40,20 +40,29 @@ def test_the_package_ships_a_model_within_budget():
 def test_the_committed_train_state_is_the_shipped_models_step():
   """`--cfg.train.resume_from=experiments/state/cpu` carries the shipped model's run to a
   fresh machine: the committed state is that step, with the same parameters and statistics
-  (and the optimizer state the shipped folder leaves out)."""
+  (and the optimizer state the shipped folder leaves out).  A shipped mean of checkpoints
+  (``training.averaged_steps``) carries the last of them: same layout, other values."""
   import jax
 
   card = json.loads((Path(jsk.default_model_path()) / "model.json").read_text())["card"]
+  averaged = card["training"].get("averaged_steps")
   state_dir = ROOT / "experiments" / "state" / "cpu"
   steps = [int(n) for n in os.listdir(state_dir) if n.isdigit()]
-  assert steps == [card["training"]["selected_step"]]
+  assert steps == [averaged[-1] if averaged else card["training"]["selected_step"]]
   shipped, carried = jsk.load_model(jsk.default_model_path()), jsk.load_model(state_dir)
   assert carried.cfg == shipped.cfg
+  differ = []
   for part in ("params", "batch_stats"):
     a, b = getattr(shipped, part), getattr(carried, part)
     assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-      np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+      assert np.shape(x) == np.shape(y)
+      if averaged:
+        differ.append(not np.array_equal(np.asarray(x), np.asarray(y)))
+      else:
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  if averaged:
+    assert len(averaged) > 1 and sum(differ) > len(differ) // 2
   assert (state_dir / str(steps[0]) / "state").is_dir()
 
 
