@@ -7,9 +7,10 @@ the paper; the authors' code used 15), and repeat until no voxel exceeds the thr
 its depth inside the shape, σ_j = max(σ, depth_scale · depth_j) voxels (depth: the distance to
 the surface, from the signed distance): joints deep in a thick part (a blob's body, a torso)
 are farther apart than joints in a thin one (fingers), so one σ either splits a thick part's
-broad ridge of probability into a row of peaks or merges neighbouring fingers.  `soft_nms` runs a fixed maximum number of iterations under `jax.lax.while_loop`
-and returns positions, scores and a validity mask; `soft_nms_numpy` is the plain loop it is
-tested against.  Ties are broken by the lowest flat index (x-major), in both.
+broad ridge of probability into a row of peaks or merges neighbouring fingers.  `soft_nms`
+runs a fixed maximum number of iterations under `jax.lax.while_loop` and returns positions,
+scores and a validity mask; `soft_nms_numpy` is the plain loop it is tested against.  Ties
+are broken by the lowest flat index (x-major), in both.
 """
 
 from __future__ import annotations

@@ -8,7 +8,8 @@ Work is shared across the grid: per character and bandwidth the features, the sy
 the encoder activations and the reference shape diameters are computed once; per granularity
 the probability maps (symmetrised as `predict` does, `postprocess.symmetrize_maps`) once;
 only soft-NMS (compiled once for the whole grid: σ, the depth scale and the threshold are
-traced), the MST and the metrics run per (σ, threshold, depth scale), through `postprocess.skeleton_from_maps` as in `predict`.
+traced), the MST and the metrics run per (σ, threshold, depth scale), through
+`postprocess.skeleton_from_maps` as in `predict`.
 
     rows = tune(characters, model=model, grid=TuneGrid())
     best = best_row(rows, metric="cd_joint")

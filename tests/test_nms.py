@@ -71,8 +71,9 @@ def test_depth_scale_widens_the_decay_of_deep_joints():
 
 
 def test_sigma_and_threshold_do_not_recompile(monkeypatch):
-  """σ, the depth scale and the threshold are traced: a 3 × 3 grid over them at one max_joints traces the loop
-  once; another max_joints (a static size) once more.  Every point still equals the loop.
+  """σ, the depth scale and the threshold are traced: a 3 × 3 grid over them at one max_joints
+  traces the loop once; another max_joints (a static size) once more.  Every point still
+  equals the loop.
   (The jit under `aot.jit`, with no programs kept on disk, whatever an earlier test set.)"""
   monkeypatch.setenv("JAXSKEL_EXPORT_CACHE", "0")
   prob = gaussian_filter(np.random.default_rng(7).uniform(size=(11, 7, 5)), 1.2)

@@ -31,9 +31,11 @@ log g over those training records), joints outside the shape are snapped onto it
 records) × (its joints)^-1 (coarse rigs, such as game blobs' bare chains, drawn more often) and
 the artist data is three sevenths of the stream (3 : 1 : 1 : 1 : 1 with the blobs). Half of the
 training examples that are not coarsened copies are shown without their granularity, as the
-``auto`` token (``model.control_auto``, ``train.auto_control_prob``): the shipped model's
-default, the rig the training data gives such a shape. The run starts from the shipped model's
-parameters (``train.init_from="default"``) and may span machines:
+``auto`` token (``model.control_auto``, ``train.auto_control_prob``), the rig the training
+data gives such a shape (the shipped card's default in sessions 9–12; tuning chose 0.02 for
+session 13's model).  Session 13's last legs added ``data/zoo2-48`` and ``data/blob3-48``
+(commands and weights in the shipped card and docs/LOG.md). The run starts from the shipped
+model's parameters (``train.init_from="default"``) and may span machines:
 ``--cfg.train.resume_from=experiments/state/cpu`` carries it from the committed state.
 
 See BUILD_NOTES.md for the measurements behind the choice and the run that trained the
