@@ -33,8 +33,9 @@ the artist data is three sevenths of the stream (3 : 1 : 1 : 1 : 1 with the blob
 training examples that are not coarsened copies are shown without their granularity, as the
 ``auto`` token (``model.control_auto``, ``train.auto_control_prob``), the rig the training
 data gives such a shape (the shipped card's default in sessions 9–12; tuning chose 0.02 for
-session 13's model).  Session 13's last legs added ``data/zoo2-48`` and ``data/blob3-48``
-(commands and weights in the shipped card and docs/LOG.md). The run starts from the shipped
+the models of sessions 13 and 14).  The legs of sessions 13 and 14 added ``data/zoo2-48``,
+``data/blob3-48``, ``data/zoo3-48`` and ``data/blob4-48`` (seeds 4, 5, 6, 7; commands and
+weights in the shipped card and docs/LOG.md). The run starts from the shipped
 model's parameters (``train.init_from="default"``) and may span machines:
 ``--cfg.train.resume_from=experiments/state/cpu`` carries it from the committed state.
 
