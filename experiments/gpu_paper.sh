@@ -24,7 +24,7 @@
 #   mkdir -p .gpu && cp -r ../shared/data/train-artist/converted .gpu/train-artist \
 #     && cp -r ../shared/data/real-dev/converted .gpu/real-dev
 # Run (the device tool): command "bash experiments/gpu_paper.sh", carry [".whl", ".gpu"],
-# timeout_s 590.  Never run on a GPU yet (none lent up to session 13): the first call should
+# timeout_s 590.  Never run on a GPU yet (none lent up to session 14): the first call should
 # keep MINUTES small and read timings.txt; each evaluation is cut at $EVAL_S seconds so that
 # what is under $OUT comes back inside the call.  Dry run on a CPU (every stage, tiny; session
 # 13: setup 2 s, data 64 s, train 143 s of which the compile ~2.5 min, evaluate 410 s, on 2
