@@ -48,6 +48,14 @@ class ModelConfig:
     warm-started network's ``auto`` starts out as ``control_auto_ref``); training teaches it
     with ``train.auto_control_prob``.  Not with ``control_film``.
   in_channels: input channels (5: sdf, k1, k2, lsd, density; fewer for channel ablations).
+  position_input: also give the stem three position channels, the voxel's place in the grid
+    (|x|, y, z, each in [-1, 1] from the grid's index; |x| so that the x-mirror augmentation and
+    the bilateral symmetry leave them unchanged), computed inside the network.  The grid holds
+    the shape's bounding box centred, so along a tube of constant cross-section, where every
+    feature channel is the same, they are what tells one height from another (the artists'
+    4-joint chains sit at fixed heights of a blob's axis; a translation-equivariant network
+    smears them into a band).  A warm start from a model without them zero-extends the stem's
+    kernel, so the new network starts out computing the old one's function.
   conv_impl: convolution formulation, see `jaxskel.model.conv3d` ("auto": "wide_mix" on the CPU,
     "xla" (lax's own 3D conv, cuDNN on a GPU) elsewhere; "wide_out" and "wide_mix" share their
     forward pass; every choice shares one parameter tree).
@@ -73,6 +81,7 @@ class ModelConfig:
   control_auto: bool = False
   control_auto_ref: float = 0.02
   in_channels: int = 5
+  position_input: bool = False
   conv_impl: str = "auto"
   dtype: str = "float32"
   bn_momentum: float = 0.9

@@ -246,6 +246,17 @@ class Hourglass(_Ctx):
     return jnp.broadcast_to(m[:, None, None, None, :], (c.shape[0], *spatial, f))
 
 
+def position_channels(spatial, dtype=jnp.float32):
+  """(X, Y, Z, 3): each voxel's place in the grid, (|x|, y, z) with x, y, z = 2 i / (N - 1) - 1
+  along each axis (`ModelConfig.position_input`); |x|, so a reflection across the grid's x
+  mid-plane leaves them unchanged."""
+  # (2 i - (N - 1)) / (N - 1): integers over one divisor, so mirrored voxels get exactly
+  # opposite values
+  axes = [(2.0 * jnp.arange(n, dtype=jnp.float32) - (n - 1)) / max(n - 1, 1) for n in spatial]
+  x, y, z = jnp.meshgrid(*axes, indexing="ij")
+  return jnp.stack([jnp.abs(x), y, z], -1).astype(dtype)
+
+
 def encode_control(control, *, cfg: ModelConfig):
   """The granularity as the network sees it (``cfg.control_encoding``): a pure function of the
   value, so training and inference always agree.  (A negative value, ``auto`` with
@@ -268,6 +279,9 @@ class SkeletonNet(_Ctx):
                encode_only: bool = False):
     cfg = self.cfg
     if encoded is None:
+      if cfg.position_input:
+        volume = jnp.concatenate([volume, position_channels(volume.shape[1:4], volume.dtype)
+                                  [None].repeat(volume.shape[0], 0)], -1)
       x = ConvBNReLU(cfg, cfg.stem_features, 5, 1, name="stem_conv")(volume, train)
       s1 = ResBlock(cfg, cfg.stem_features, name="stem_res")(x, train)
     else:

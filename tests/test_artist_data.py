@@ -391,3 +391,50 @@ def test_film_conditioning_starts_as_identity_and_learns():
 
   g = jax.grad(loss)(merged)
   assert float(jnp.abs(g["module_0"]["film_2"]["kernel"]).max()) > 0
+
+
+def test_position_channels_are_the_grid_place_and_mirror_invariant():
+  pc = np.asarray(model.position_channels((4, 5, 6)))
+  assert pc.shape == (4, 5, 6, 3)
+  np.testing.assert_allclose(pc[:, 0, 0, 0], [1, 1 / 3, 1 / 3, 1], atol=1e-6)  # |x|
+  np.testing.assert_allclose(pc[0, :, 0, 1], np.linspace(-1, 1, 5), atol=1e-6)  # y
+  np.testing.assert_allclose(pc[0, 0, :, 2], np.linspace(-1, 1, 6), atol=1e-6)  # z
+  np.testing.assert_array_equal(pc, pc[::-1])  # the x-mirror augmentation leaves them alone
+
+
+def test_position_input_reaches_the_maps_and_warm_starts_exactly(monkeypatch):
+  base = model.ModelConfig(grid=16, num_modules=1, stem_features=4, encoder_features=(4, 6, 8))
+  pos = model.ModelConfig(**{**base.__dict__, "position_input": True})
+  p0, s0 = model.init(jax.random.key(0), cfg=base)
+  p1, s1 = model.init(jax.random.key(1), cfg=pos)
+  assert p1["stem_conv"]["Conv_0"]["kernel"].shape == (5, 5, 5, 8, 4)
+  # The position channels reach the output: zeroing their weights changes the maps.
+  x = jnp.asarray(np.random.default_rng(0).normal(size=(1, 16, 16, 16, 5)), jnp.float32)
+  c = jnp.full((1,), 0.02)
+  k1 = p1["stem_conv"]["Conv_0"]["kernel"]
+  off = {**p1, "stem_conv": {**p1["stem_conv"], "Conv_0": {"kernel": k1.at[..., 5:, :].set(0)}}}
+  (j1, _), = model.apply(p1, s1, x, c, train=False, rng=None, cfg=pos)[0]
+  (j1off, _), = model.apply(off, s1, x, c, train=False, rng=None, cfg=pos)[0]
+  assert float(jnp.max(jnp.abs(j1 - j1off))) > 1e-3
+  # The warm start zero-extends the stem: the position model then computes the plain one's
+  # function exactly.
+  from types import SimpleNamespace
+
+  import jaxskel.inference as inference
+  from jaxskel.train import loop
+
+  st = SimpleNamespace(params=p1, batch_stats=s1,
+                       replace=lambda **kw: SimpleNamespace(**{"params": p1, "batch_stats": s1,
+                                                               **kw}))
+  loaded = SimpleNamespace(params=p0, batch_stats=s0, cfg=base, source="plain")
+  monkeypatch.setattr(inference, "load_model", lambda path: loaded)
+  logs = []
+  warm = loop.warm_start(st, "plain", log=logs.append)
+  k = np.asarray(warm.params["stem_conv"]["Conv_0"]["kernel"])
+  np.testing.assert_array_equal(k[..., :5, :], np.asarray(p0["stem_conv"]["Conv_0"]["kernel"]))
+  assert not k[..., 5:, :].any()
+  assert "zero-extended" in logs[0] and "stem_conv" in logs[0]
+  (a, ab), = model.apply(p0, s0, x, c, train=False, rng=None, cfg=base)[0]
+  (b, bb), = model.apply(warm.params, warm.batch_stats, x, c, train=False, rng=None, cfg=pos)[0]
+  np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-5)
+  np.testing.assert_allclose(np.asarray(bb), np.asarray(ab), atol=1e-5)

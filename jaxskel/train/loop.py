@@ -160,13 +160,31 @@ def load_warm_start(path: str):
     raise JaxskelError(f"train.init_from: {e}") from None
 
 
+def _grown_inputs(loaded: tuple, here: tuple) -> bool:
+  """A 3D convolution kernel (k, k, k, cin, cout) with the three position channels more here
+  than in the loaded model and otherwise the same (`ModelConfig.position_input` added to a
+  model without it)."""
+  return (len(loaded) == len(here) == 5 and loaded[:3] == here[:3]
+          and loaded[4] == here[4] and here[3] == loaded[3] + 3)
+
+
+def _zero_extend(kernel, shape: tuple):
+  """The loaded kernel with zero weights for the extra input channels: the network then
+  computes what the loaded one did whatever those channels hold."""
+  kernel = np.asarray(kernel)
+  out = np.zeros(shape, kernel.dtype)
+  out[..., :kernel.shape[3], :] = kernel
+  return out
+
+
 def warm_start(state: TrainState, path: str, *, log: Callable[[str], None],
                partial: bool = False) -> TrainState:
   """`state` with parameters and batch statistics from a model folder or training workdir
   (``"default"``: the shipped model).  Every array of the loaded model must exist here with
   the same shape (with `partial`, those that do not are skipped); arrays only this model has
   (a layer added to the architecture, e.g. FiLM conditioning) keep their initial values and
-  are listed."""
+  are listed; the stem's kernel of a model with position input, warm-started from one
+  without, gets the loaded weights and zeros for the three position channels."""
   from flax import traverse_util
 
   from jaxskel import inference
@@ -177,10 +195,15 @@ def warm_start(state: TrainState, path: str, *, log: Callable[[str], None],
       raise JaxskelError("train.init_from='default': no model ships with this installation")
   loaded = inference.load_model(path)
   out = {}
-  fresh = []
+  fresh, extended = [], []
   for part in ("params", "batch_stats"):
     old = traverse_util.flatten_dict(jax.device_get(getattr(state, part)) or {})
     new = traverse_util.flatten_dict(jax.device_get(getattr(loaded, part)) or {})
+    for k in list(new):
+      if (k in old and k[0] == "stem_conv" and not loaded.cfg.position_input
+          and _grown_inputs(np.shape(new[k]), np.shape(old[k]))):
+        new[k] = _zero_extend(new[k], np.shape(old[k]))
+        extended.append("/".join(map(str, k)))
     bad = [k for k in new if k not in old or np.shape(new[k]) != np.shape(old[k])]
     if partial:
       new = {k: v for k, v in new.items() if k not in bad}
@@ -192,7 +215,8 @@ def warm_start(state: TrainState, path: str, *, log: Callable[[str], None],
         {k: jnp.asarray(new[k], np.asarray(v).dtype) if k in new else v for k, v in old.items()})
   log(f"warm start from {loaded.source}" + (f"; {len(fresh)} new arrays keep their "
                                             f"initial values ({', '.join(fresh[:4])}...)"
-                                            if fresh else ""))
+                                            if fresh else "")
+      + (f"; zero-extended to more input channels: {', '.join(extended)}" if extended else ""))
   # Adam's moments start at zero whatever the parameters, so the fresh state's optimizer
   # state stays valid.
   return state.replace(params=out["params"], batch_stats=out["batch_stats"])
