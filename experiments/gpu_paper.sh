@@ -6,9 +6,9 @@
 #   2. builds 88³ datasets on the machine's cores: the train-artist conversions (split by skeleton
 #      template as the CPU model's, no augmentation: time), procedural characters and blobs;
 #   3. trains the paper preset with the CPU model's data settings (log granularity, `auto`,
-#      snapped targets, template balancing), warm-started from the shipped model where the
-#      layers fit (`train.init_partial`: module 1 but its dense control map, whose size follows
-#      the grid; modules 2-4 start fresh), Adam 1e-4, for $MINUTES minutes;
+#      position input, snapped targets, template balancing), warm-started from the shipped
+#      model where the layers fit (`train.init_partial`: module 1 but its dense control map,
+#      whose size follows the grid; modules 2-4 start fresh), Adam 1e-4, for $MINUTES minutes;
 #   4. exports the last step and evaluates it on the train-artist validation split and on
 #      real-dev (the yardstick: read, never tuned on), soft-NMS σ scaled from the 48³ setting
 #      (1.5 voxels × grid/48, threshold 0.15; not tuned at 88³);
@@ -24,7 +24,7 @@
 #   mkdir -p .gpu && cp -r ../shared/data/train-artist/converted .gpu/train-artist \
 #     && cp -r ../shared/data/real-dev/converted .gpu/real-dev
 # Run (the device tool): command "bash experiments/gpu_paper.sh", carry [".whl", ".gpu"],
-# timeout_s 590.  Never run on a GPU yet (none lent up to session 14): the first call should
+# timeout_s 590.  Never run on a GPU yet (none lent up to session 15): the first call should
 # keep MINUTES small and read timings.txt; each evaluation is cut at $EVAL_S seconds so that
 # what is under $OUT comes back inside the call.  Dry run on a CPU (every stage, tiny; session
 # 13: setup 2 s, data 64 s, train 143 s of which the compile ~2.5 min, evaluate 410 s, on 2
@@ -71,7 +71,8 @@ stamp data
 $J train --config experiments/configs/paper.py --workdir "$WORK/run" --cfg.model.grid="$GRID" \
   --cfg.model.num_modules="$MODULES" --cfg.model.control_encoding=log \
   --cfg.model.control_log_mean=-3.45 --cfg.model.control_log_std=1.25 \
-  --cfg.model.control_auto=True --cfg.train.auto_control_prob=0.5 --cfg.targets.outside=snap \
+  --cfg.model.control_auto=True --cfg.model.position_input=True \
+  --cfg.train.auto_control_prob=0.5 --cfg.targets.outside=snap \
   "--cfg.data.dir=$WORK/artist,$WORK/proc,$WORK/blob" "--cfg.data.dir_weights=(3.0,1.0,1.0)" \
   --cfg.data.balance_power=0.5 --cfg.data.rig_size_power=1.0 --cfg.data.batch_size=4 \
   --cfg.train.init_from=default --cfg.train.init_partial=True --cfg.optim.lr=1e-4 \

@@ -35,7 +35,9 @@ training examples that are not coarsened copies are shown without their granular
 data gives such a shape (the shipped card's default in sessions 9–12; tuning chose 0.02 for
 the models of sessions 13 and 14).  The legs of sessions 13 and 14 added ``data/zoo2-48``,
 ``data/blob3-48``, ``data/zoo3-48`` and ``data/blob4-48`` (seeds 4, 5, 6, 7; commands and
-weights in the shipped card and docs/LOG.md). The run starts from the shipped
+weights in the shipped card and docs/LOG.md); session 15's three legs added the position input
+(``model.position_input``: the grid's |x|, y, z as three more stem inputs, zero-extended from the
+ninth leg's weights) and raised the procedural share to 3. The run starts from the shipped
 model's parameters (``train.init_from="default"``) and may span machines:
 ``--cfg.train.resume_from=experiments/state/cpu`` carries it from the committed state.
 
@@ -53,7 +55,7 @@ def get_config(arg=None):
   cfg = ExperimentConfig(
       name="cpu",
       model=ModelConfig(grid=48, num_modules=1, control_encoding="log", control_log_mean=-3.45,
-                        control_log_std=1.25, control_auto=True),
+                        control_log_std=1.25, control_auto=True, position_input=True),
       targets=TargetConfig(outside="snap"),
       optim=OptimConfig(lr=3e-4, weight_decay=1e-4, schedule="cosine", warmup_steps=100,
                         grad_clip_norm=1.0),
