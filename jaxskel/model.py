@@ -280,8 +280,8 @@ class SkeletonNet(_Ctx):
     cfg = self.cfg
     if encoded is None:
       if cfg.position_input:
-        volume = jnp.concatenate([volume, position_channels(volume.shape[1:4], volume.dtype)
-                                  [None].repeat(volume.shape[0], 0)], -1)
+        pos = position_channels(volume.shape[1:4], volume.dtype)
+        volume = jnp.concatenate([volume, jnp.broadcast_to(pos, (*volume.shape[:4], 3))], -1)
       x = ConvBNReLU(cfg, cfg.stem_features, 5, 1, name="stem_conv")(volume, train)
       s1 = ResBlock(cfg, cfg.stem_features, name="stem_res")(x, train)
     else:
