@@ -301,20 +301,21 @@ def probability_maps(model: LoadedModel, volume, control: float | str, *, encode
   return np.asarray(jp), np.asarray(bp)
 
 
-NMS_KEYS = ("sigma", "threshold", "depth_scale")  # what a card's ``nms`` may set
+NMS_KEYS = ("sigma", "threshold", "depth_scale", "refine")  # what a card's ``nms`` may set
 
 
 def model_config(model: LoadedModel) -> PredictConfig:
   """The post-processing a model was tuned with (its card's ``default_control`` and
-  ``nms`` {sigma, threshold, depth_scale}, as `jaxskel tune` finds them), else the paper's
-  values."""
+  ``nms`` {sigma, threshold, depth_scale, refine}, as `jaxskel tune` finds them), else the
+  paper's values."""
   cfg = PredictConfig()
   if model.default_control is not None:
     cfg = dataclasses.replace(cfg, control=model.default_control)
   tuned = model.card.get("nms") or {}
   if tuned:
     cfg = dataclasses.replace(cfg, nms=dataclasses.replace(
-        cfg.nms, **{k: float(v) for k, v in tuned.items() if k in NMS_KEYS}))
+        cfg.nms, **{k: (v is True if k == "refine" else float(v))
+                    for k, v in tuned.items() if k in NMS_KEYS}))
   return cfg
 
 

@@ -11,6 +11,14 @@ broad ridge of probability into a row of peaks or merges neighbouring fingers.  
 runs a fixed maximum number of iterations under `jax.lax.while_loop` and returns positions,
 scores and a validity mask; `soft_nms_numpy` is the plain loop it is tested against.  Ties
 are broken by the lowest flat index (x-major), in both.
+
+Peaks are voxels; `refine_peaks` (``NMSConfig.refine``) moves each to the vertex of a
+parabola fitted, per axis, to the logarithm of the map at the voxel and its two neighbours,
+as the map stood when that joint was picked (the input times the decays of the joints picked
+before it): the sub-voxel peak of a Gaussian blob, which is what the training targets are.
+The fit uses the map without the shape mask (a voxel beside the surface has a masked neighbour
+of probability 0, whose logarithm would pull every such joint half a voxel inward), and an
+axis whose three values do not make a maximum keeps its integer position.
 """
 
 from __future__ import annotations
@@ -31,12 +39,14 @@ class NMSConfig:
   """sigma: decay standard deviation in voxels.  threshold: stop below this probability.
   max_joints: fixed output size (the loop stops early when the map is exhausted).
   depth_scale: each joint's σ is max(sigma, depth_scale × its depth in voxels); 0 (the
-  paper's constant σ) needs no depth map."""
+  paper's constant σ) needs no depth map.  refine: sub-voxel peak positions (`refine_peaks`);
+  False (the paper) keeps voxel centres."""
 
   sigma: float = 4.5
   threshold: float = 0.013
   max_joints: int = 256
   depth_scale: float = 0.0
+  refine: bool = False
 
   def __post_init__(self):
     for name in ("sigma", "threshold", "depth_scale"):
@@ -127,3 +137,43 @@ def soft_nms_numpy(prob: np.ndarray, *, cfg: NMSConfig = NMSConfig(),
     gx, gy, gz = (np.exp(-(a - np.float32(c)) ** 2 * inv) for a, c in zip(axes, idx))
     p = p * (np.float32(1.0) - gx[:, None, None] * gy[None, :, None] * gz[None, None, :])
   return np.asarray(pos, np.int64).reshape(-1, 3), np.asarray(scores, np.float32)
+
+
+def refine_peaks(prob: np.ndarray, pos: np.ndarray, *, cfg: NMSConfig = NMSConfig(),
+                 depth: np.ndarray | None = None) -> np.ndarray:
+  """Sub-voxel offsets (K, 3) in [-0.5, 0.5] of the soft-NMS peaks `pos` (K, 3) (voxel
+  indices, in the order they were picked) on `prob` (X, Y, Z): per axis the vertex of the
+  parabola through the logarithm of the map at the peak and its two neighbours, the map taken
+  as it stood when the peak was picked (`prob` times the decays of the peaks before it, with
+  their σ as `soft_nms` gives them).  An axis at the grid's edge, or whose three values are not
+  positive or do not make a maximum, gets 0.  Host NumPy: 7 voxels per peak."""
+  p = np.asarray(prob, np.float32)
+  pos = np.asarray(pos, np.int64).reshape(-1, 3)
+  d = None if depth is None else np.asarray(depth, np.float32)
+  if cfg.depth_scale > 0 and d is None:
+    raise ValueError("NMSConfig.depth_scale > 0 needs a depth map (voxels inside the shape)")
+  shape = np.asarray(p.shape)
+  steps = np.concatenate([np.zeros((1, 3), np.int64), np.eye(3, dtype=np.int64),
+                          -np.eye(3, dtype=np.int64)])  # centre, +x, +y, +z, -x, -y, -z
+  out = np.zeros(pos.shape, np.float64)
+  inv = np.zeros(len(pos), np.float32)
+  for k, c in enumerate(pos):
+    pts = np.clip(c + steps, 0, shape - 1)
+    v = p[pts[:, 0], pts[:, 1], pts[:, 2]].astype(np.float64)
+    if k:
+      d2 = np.sum((pts[:, None, :] - pos[None, :k, :]).astype(np.float64) ** 2, axis=-1)
+      v = v * np.prod(1.0 - np.exp(-d2 * inv[None, :k]), axis=1)
+    sj = np.float32(cfg.sigma) if d is None else max(
+        np.float32(cfg.sigma), np.float32(cfg.depth_scale) * d[tuple(c)])
+    inv[k] = np.float32(1.0) / (np.float32(2.0) * sj * sj)
+    for a in range(3):
+      if not 0 < c[a] < shape[a] - 1:
+        continue
+      c0, cp, cm = v[0], v[1 + a], v[4 + a]
+      if min(c0, cp, cm) <= 0:
+        continue
+      lm, l0, lp = np.log(cm), np.log(c0), np.log(cp)
+      curv = lm - 2.0 * l0 + lp
+      if curv < 0 and l0 >= max(lm, lp):
+        out[k, a] = float(np.clip(0.5 * (lm - lp) / curv, -0.5, 0.5))
+  return out

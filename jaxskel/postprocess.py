@@ -7,7 +7,8 @@ that prediction, tuning and the training run's validation skeletons compute the 
   (`voxel_plane` puts such a plane in voxel coordinates);
 * `voxel_skeleton`: soft-NMS on the masked joint map, mirror pairing of the joints across the
   plane (`pair_mirrored`), then the minimum spanning tree over the bone map, all in voxel
-  coordinates; an empty joint map gives one joint at the centroid and a `PredictionWarning`;
+  coordinates, with sub-voxel peak positions when ``NMSConfig.refine`` (`nms.refine_peaks`);
+  an empty joint map gives one joint at the centroid and a `PredictionWarning`;
 * `skeleton_from_maps`: the same in the input mesh's coordinates, as a named `Skeleton`;
 * `check_control` / `control_input` / `format_control`: a granularity as users give it (a
   number in [0, 1] or ``"auto"``, the network's own choice for the shape) and as the network
@@ -140,6 +141,8 @@ def voxel_skeleton(joint_prob: np.ndarray, bone_prob: np.ndarray, mask: np.ndarr
   parents, root = mst.build_tree(joints, np.asarray(bone_prob), mask, centroid=centroid,
                                  mirror=mirror, cfg=mst_cfg,
                                  plane=None if plane is None else (plane.normal, plane.offset))
+  if nms_cfg.refine:  # the tree is the voxel peaks'; only the positions move (≤ ½ voxel)
+    joints = joints + nms.refine_peaks(joint_prob, pos, cfg=nms_cfg, depth=depth)
   return joints, parents, score, root
 
 

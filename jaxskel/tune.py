@@ -43,9 +43,10 @@ class TuneGrid:
   controls: tuple[float | str, ...] = (0.0, 0.02, 0.05, 0.1)  # "auto" too (model.control_auto)
   bandwidths: tuple[float, ...] = (10.0,)
   depth_scales: tuple[float, ...] = (0.0,)  # `nms.NMSConfig.depth_scale`; 0: constant σ
+  refines: tuple[bool, ...] = (False,)  # `nms.NMSConfig.refine`: sub-voxel peaks
 
   def __post_init__(self):
-    for name in ("sigmas", "thresholds", "controls", "bandwidths", "depth_scales"):
+    for name in ("sigmas", "thresholds", "controls", "bandwidths", "depth_scales", "refines"):
       if not getattr(self, name):
         raise JaxskelError(f"tune: no {name} to try")
     for name in ("sigmas", "thresholds", "bandwidths", "depth_scales"):
@@ -57,16 +58,19 @@ class TuneGrid:
                          tuple(postprocess.check_control(c) for c in self.controls))
     except JaxskelError as e:
       raise JaxskelError(f"tune: {e} (granularities: numbers in [0, 1] or 'auto')") from None
+    if any(not isinstance(r, (bool, np.bool_)) for r in self.refines):
+      raise JaxskelError(f"tune: refines must be true or false, got {self.refines}")
+    object.__setattr__(self, "refines", tuple(bool(r) for r in self.refines))
     if any(s <= 0 for s in self.sigmas) or any(b <= 0 for b in self.bandwidths):
       raise JaxskelError("tune: σ and bandwidths must be > 0")
 
   @property
   def size(self) -> int:
     return (len(self.sigmas) * len(self.thresholds) * len(self.controls)
-            * len(self.bandwidths) * len(self.depth_scales))
+            * len(self.bandwidths) * len(self.depth_scales) * len(self.refines))
 
 
-KEYS = ("bandwidth", "control", "sigma", "threshold", "depth_scale")
+KEYS = ("bandwidth", "control", "sigma", "threshold", "depth_scale", "refine")
 
 
 def tune(characters: Iterable[tuple[str, Mesh, Skeleton]], *, model: predict.LoadedModel,
@@ -74,7 +78,7 @@ def tune(characters: Iterable[tuple[str, Mesh, Skeleton]], *, model: predict.Loa
          base: postprocess.PredictConfig = postprocess.PredictConfig(),
          log: Callable[[str], None] | None = None) -> list[dict]:
   """Mean metrics over `characters` ((name, mesh, reference skeleton) triples) for every grid
-  point.  Returns rows {bandwidth, control, sigma, threshold, depth_scale, joints (mean
+  point.  Returns rows {bandwidth, control, sigma, threshold, depth_scale, refine, joints (mean
   predicted count), *metrics.COLUMNS}, in grid order."""
   from jaxskel import features
 
@@ -95,23 +99,25 @@ def tune(characters: Iterable[tuple[str, Mesh, Skeleton]], *, model: predict.Loa
       for c in grid.controls:
         jp, bp = predict.probability_maps(model, volume, c, encoded=encoded)
         jp, bp = postprocess.symmetrize_maps(jp, bp, plane=plane, volume=volume)
-        for s, t, k in itertools.product(grid.sigmas, grid.thresholds, grid.depth_scales):
-          cfg = dataclasses.replace(base, nms=dataclasses.replace(base.nms, sigma=s,
-                                                                  threshold=t, depth_scale=k))
+        for s, t, k, r in itertools.product(grid.sigmas, grid.thresholds, grid.depth_scales,
+                                            grid.refines):
+          cfg = dataclasses.replace(base, nms=dataclasses.replace(
+              base.nms, sigma=s, threshold=t, depth_scale=k, refine=r))
           with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # an empty map: one joint, counted
             sk = postprocess.skeleton_from_maps(jp, bp, volume, plane=plane, cfg=cfg,
                                                 centroid_input=mesh.vertices.mean(0))
           m = metrics.evaluate(sk, ref, mesh, ref_diameter=diam)
-          per_point.setdefault((bw, c, s, t, k), []).append({**m, "joints": sk.num_joints})
+          per_point.setdefault((bw, c, s, t, k, r), []).append({**m, "joints": sk.num_joints})
     log(f"{name}: done ({count})")
   if not per_point:
     raise JaxskelError("tune: no characters")
   rows = []
-  for bw, c, s, t, k in itertools.product(grid.bandwidths, grid.controls, grid.sigmas,
-                                          grid.thresholds, grid.depth_scales):
-    rs = per_point[(bw, c, s, t, k)]
+  for bw, c, s, t, k, r in itertools.product(grid.bandwidths, grid.controls, grid.sigmas,
+                                             grid.thresholds, grid.depth_scales, grid.refines):
+    rs = per_point[(bw, c, s, t, k, r)]
     rows.append({"bandwidth": bw, "control": c, "sigma": s, "threshold": t, "depth_scale": k,
+                 "refine": r,
                  "joints": float(np.mean([r["joints"] for r in rs])),
                  **{k: float(np.mean([r[k] for r in rs])) for k in metrics.COLUMNS},
                  "characters": len(rs)})

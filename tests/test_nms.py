@@ -101,3 +101,68 @@ def test_unjitted_equals_jitted():
   cfg = NMSConfig(sigma=2.0, threshold=0.3, max_joints=12)
   for a, b in zip(nms.soft_nms(prob, cfg=cfg), nms.soft_nms_jit(prob, cfg=cfg)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def _gaussian(shape, centre, sigma, amp=1.0):
+  g = np.indices(shape, dtype=np.float64)
+  d2 = sum((g[a] - centre[a]) ** 2 for a in range(3))
+  return amp * np.exp(-d2 / (2 * sigma ** 2))
+
+
+def test_refine_recovers_the_centre_of_a_gaussian_blob():
+  """The logarithm of a Gaussian is a parabola along each axis, so the fit is exact: a blob
+  centred between voxels comes back at its centre, to float32 rounding, however far from
+  the voxel centre (up to ½ voxel) and whatever its width."""
+  rng = np.random.default_rng(0)
+  for _ in range(10):
+    centre = rng.uniform(6, 14, size=3)
+    prob = _gaussian((20, 21, 22), centre, rng.uniform(1.0, 3.0), rng.uniform(0.3, 1.0))
+    cfg = NMSConfig(sigma=2.0, threshold=0.05, max_joints=4)
+    pos, score, valid = nms.soft_nms_jit(prob.astype(np.float32), cfg=cfg)
+    first = np.asarray(pos)[:1]
+    np.testing.assert_array_equal(first[0], np.round(centre))
+    off = nms.refine_peaks(prob, first, cfg=cfg)
+    assert np.all(np.abs(off) <= 0.5)
+    np.testing.assert_allclose(first[0] + off[0], centre, atol=2e-4)
+
+
+def test_refine_fits_the_map_as_it_stood_when_each_joint_was_picked():
+  """The second peak's fit is on the input times the first peak's decay (the map soft-NMS
+  picked it from), computed here over the whole array as `soft_nms_numpy` does; on the raw
+  input its neighbourhood would be a slope toward the first blob and the fit would land
+  elsewhere.  Also with a depth-scaled σ."""
+  shape = (24, 16, 16)
+  prob = (_gaussian(shape, (8.3, 8.0, 7.6), 2.0) + _gaussian(shape, (13.6, 8.2, 8.4), 2.0, 0.8))
+  depth = np.full(shape, 3.0, np.float32)
+  for cfg, dmap in ((NMSConfig(sigma=2.0, threshold=0.1), None),
+                    (NMSConfig(sigma=1.0, threshold=0.1, depth_scale=0.9), depth)):
+    pos, _ = nms.soft_nms_numpy(prob, cfg=cfg, depth=dmap)
+    assert len(pos) >= 2
+    off = nms.refine_peaks(prob, pos, cfg=cfg, depth=dmap)
+    p = prob.copy()
+    axes = np.indices(shape, dtype=np.float64)
+    for k, c in enumerate(pos):
+      want = np.zeros(3)
+      for a in range(3):
+        e = np.eye(3, dtype=int)[a]
+        lm, l0, lp = (np.log(p[tuple(c + s * e)]) for s in (-1, 0, 1))
+        if lm - 2 * l0 + lp < 0 and l0 >= max(lm, lp):
+          want[a] = np.clip(0.5 * (lm - lp) / (lm - 2 * l0 + lp), -0.5, 0.5)
+      np.testing.assert_allclose(off[k], want, atol=1e-5)
+      sj = max(cfg.sigma, cfg.depth_scale * (0 if dmap is None else dmap[tuple(c)]))
+      p = p * (1 - np.exp(-sum((axes[a] - c[a]) ** 2 for a in range(3)) / (2 * sj * sj)))
+    raw = nms.refine_peaks(prob, pos[1:2], cfg=cfg, depth=dmap)
+    assert np.abs(raw[0] - off[1]).max() > 0.05  # the decay matters
+
+
+def test_refine_leaves_axes_it_cannot_fit():
+  """Zero offsets at the grid's edge, next to a zero (or negative) value, and on a plateau;
+  `depth_scale` without a depth map is refused as in `soft_nms`."""
+  prob = np.zeros((5, 5, 5), np.float32)
+  prob[0, 2, 2], prob[1, 2, 2], prob[0, 3, 2] = 1.0, 0.5, 0.7  # x at the edge; +y 0.7, -y 0
+  prob[3, 3, 3], prob[2, 3, 3], prob[4, 3, 3] = 0.6, 0.6, 0.6  # a plateau along x
+  prob[3, 2, 3], prob[3, 4, 3], prob[3, 3, 2], prob[3, 3, 4] = 0.3, 0.3, 0.3, 0.3
+  off = nms.refine_peaks(prob, np.array([[0, 2, 2], [3, 3, 3]]), cfg=NMSConfig(sigma=0.1))
+  np.testing.assert_array_equal(off, [[0, 0, 0], [0, 0, 0]])
+  with pytest.raises(ValueError, match="depth map"):
+    nms.refine_peaks(prob, np.array([[3, 3, 3]]), cfg=NMSConfig(depth_scale=0.5))

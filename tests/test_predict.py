@@ -175,6 +175,12 @@ def test_the_model_card_sets_the_tuned_post_processing(exported, humanoid, tmp_p
                                                             "depth_scale": 0.3}})
   assert predict.model_config(predict.load_model(tmp_path / "deep")).nms == nms.NMSConfig(
       sigma=1.5, threshold=0.15, depth_scale=0.3)
+  assert not predict.model_config(predict.load_model(tmp_path / "deep")).nms.refine
+  # A card's refine is a JSON true (anything else, a string "false" too, keeps voxel centres).
+  for value, want in ((True, True), (False, False), ("false", False), (1, False)):
+    predict.export_model(m, tmp_path / f"refine-{value}", card={"nms": {"refine": value}})
+    assert predict.model_config(predict.load_model(tmp_path / f"refine-{value}")
+                                ).nms.refine is want
   pred = jsk.predict(mesh, model=tuned, volume=volume)
   assert pred.control == 0.3
   assert jsk.predict(mesh, model=tuned, control=0.1, reuse=pred).control == 0.1

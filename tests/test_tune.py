@@ -28,14 +28,16 @@ def test_grid_points_equal_direct_predictions(tiny_model):
   mesh, ref = capsule_humanoid(sections=8)
   base = predict.PredictConfig(nms=nms.NMSConfig(max_joints=10))
   grid = tune.TuneGrid(sigmas=(3.0, 6.0), thresholds=(0.013, 0.5), controls=(0.02, 0.4),
-                       depth_scales=(0.0, 1.0))
+                       depth_scales=(0.0, 1.0), refines=(False, True))
   rows = tune.tune([("h", mesh, ref)], model=tiny_model, grid=grid, base=base)
-  assert len(rows) == grid.size == 16
+  assert len(rows) == grid.size == 32
   assert [tuple(r[k] for k in tune.KEYS) for r in rows[:3]] == [
-      (10.0, 0.02, 3.0, 0.013, 0.0), (10.0, 0.02, 3.0, 0.013, 1.0), (10.0, 0.02, 3.0, 0.5, 0.0)]
-  for r in (rows[0], rows[1], rows[-1]):
+      (10.0, 0.02, 3.0, 0.013, 0.0, False), (10.0, 0.02, 3.0, 0.013, 0.0, True),
+      (10.0, 0.02, 3.0, 0.013, 1.0, False)]
+  for r in (rows[0], rows[1], rows[2], rows[-1]):
     cfg = dataclasses.replace(base, nms=dataclasses.replace(
-        base.nms, sigma=r["sigma"], threshold=r["threshold"], depth_scale=r["depth_scale"]))
+        base.nms, sigma=r["sigma"], threshold=r["threshold"], depth_scale=r["depth_scale"],
+        refine=r["refine"]))
     with warnings.catch_warnings():
       warnings.simplefilter("ignore", UserWarning)  # an empty map: a one-joint skeleton
       pred = predict.predict(mesh, model=tiny_model, control=r["control"], cfg=cfg)
@@ -72,6 +74,9 @@ def test_table_and_bad_grids(tmp_path):
     tune.TuneGrid(controls=(1.5,))
   with pytest.raises(JaxskelError, match="no sigmas"):
     tune.TuneGrid(sigmas=())
+  with pytest.raises(JaxskelError, match="refines must be true or false"):
+    tune.TuneGrid(refines=(0.5,))
+  assert tune.TuneGrid(refines=(np.True_, False)).refines == (True, False)
   with pytest.raises(JaxskelError, match="unknown metric"):
     tune.best_row(rows, metric="speed")
 
@@ -92,12 +97,17 @@ def test_cli_tune_writes_the_table(tiny_model, tmp_path, capsys):
   out = tmp_path / "tune.csv"
   assert cli.main(["tune", "--data", str(data), "--checkpoint", str(model_dir), "-o", str(out),
                    "--sigmas", "3,5", "--thresholds", "0.013", "--controls", "0.02",
-                   "--depth-scales", "0,0.5"]) == 0
+                   "--depth-scales", "0,0.5", "--refines", "no,1"]) == 0
   lines = out.read_text().splitlines()
-  assert len(lines) == 5 and lines[0].startswith(
-      "bandwidth,control,sigma,threshold,depth_scale,joints")
-  assert [line.split(",")[4] for line in lines[1:]] == ["0.0", "0.5", "0.0", "0.5"]
+  assert len(lines) == 9 and lines[0].startswith(
+      "bandwidth,control,sigma,threshold,depth_scale,refine,joints")
+  assert [line.split(",")[4] for line in lines[1:]] == ["0.0"] * 2 + ["0.5"] * 2 + [
+      "0.0"] * 2 + ["0.5"] * 2
+  assert [line.split(",")[5] for line in lines[1:]] == ["False", "True"] * 4
   assert "best cd_joint" in capsys.readouterr().out
   assert cli.main(["tune", "--data", str(data), "--checkpoint", str(model_dir), "-o", str(out),
                    "--controls", "0.02,2"]) == 2
   assert "granularities" in capsys.readouterr().err
+  assert cli.main(["tune", "--data", str(data), "--checkpoint", str(model_dir), "-o", str(out),
+                   "--refines", "maybe"]) == 2
+  assert "expected comma-separated 0/1" in capsys.readouterr().err

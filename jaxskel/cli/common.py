@@ -193,6 +193,17 @@ def floats(text: str) -> tuple[float, ...]:
     raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
 
 
+def bools(text: str) -> tuple[bool, ...]:
+  """argparse type: comma-separated on/off values (0/1, no/yes, false/true, off/on)."""
+  table = {"0": False, "no": False, "false": False, "off": False,
+           "1": True, "yes": True, "true": True, "on": True}
+  try:
+    return tuple(table[v.strip().lower()] for v in text.split(",") if v.strip())
+  except KeyError:
+    raise argparse.ArgumentTypeError(f"expected comma-separated 0/1 (or no/yes), got {text!r}"
+                                     ) from None
+
+
 def control(text: str) -> float | str:
   """argparse type: a granularity, a number or ``auto`` (the library checks the range)."""
   if text.strip().lower() == "auto":

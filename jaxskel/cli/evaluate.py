@@ -9,7 +9,7 @@ from typing import Callable
 
 from jaxskel.cli.common import control as control_type
 from jaxskel.cli.common import controls as controls_type
-from jaxskel.cli.common import (check_out, distinct_outputs, floats, load_cfg, load_mesh,
+from jaxskel.cli.common import (bools, check_out, distinct_outputs, floats, load_cfg, load_mesh,
                                 warn_as_lines, warn_features, working_on)
 from jaxskel.errors import InputError, JaxskelError
 
@@ -150,7 +150,7 @@ def cmd_tune(args) -> int:
   working_on(args, path)
   model = inference.load_model(path)
   given = {k: getattr(args, k) for k in ("sigmas", "thresholds", "controls", "bandwidths",
-                                     "depth_scales") if getattr(args, k) is not None}
+                                     "depth_scales", "refines") if getattr(args, k) is not None}
   grid = tune.TuneGrid(**given)  # the rest: TuneGrid's defaults
   if args.limit is not None and args.limit < 1:
     raise JaxskelError(f"--limit must be at least 1, got {args.limit}")
@@ -223,6 +223,8 @@ def add_tune(sub, common) -> None:
   p.add_argument("--depth-scales", type=floats, default=None, help="soft-NMS depth scales: "
                  "a joint's σ is max(σ, scale × its depth inside the shape in voxels) "
                  "(default 0: constant σ)")
+  p.add_argument("--refines", type=bools, default=None, help="sub-voxel joint positions "
+                 "(soft-NMS peaks refined by a log-parabola fit), e.g. 0,1 (default 0)")
   p.add_argument("--metric", default="cd_joint", help="the metric that picks the best point")
   p.add_argument("--limit", type=int, default=None, help="the first N characters only")
   p.set_defaults(run=cmd_tune)
