@@ -211,6 +211,18 @@ def replace_section(path: str, text: str, command: str) -> bool:
   return True
 
 
+def kept_data_table(path: str) -> str | None:
+  """The "### Data" table of the report section of `path` (None when it has none)."""
+  notes = open(path, encoding="utf-8").read()
+  if BEGIN not in notes or END not in notes.split(BEGIN, 1)[1]:
+    return None
+  section = notes.split(BEGIN, 1)[1].split(END, 1)[0]
+  if "### Data" not in section:
+    return None
+  block = "### Data" + section.split("### Data", 1)[1]
+  return block.split("\n### ", 1)[0].strip()
+
+
 def _f(v, digits=2):
   return "–" if v is None else f"{v:.{digits}f}"
 
@@ -274,9 +286,17 @@ def main(argv=None):
   p.add_argument("--curve-plot", default=None, help="write the training curve here (.png)")
   p.add_argument("--dataset", action="append", default=[], help="a dataset it trained on "
                  "(record counts per split; repeatable)")
+  p.add_argument("--keep-data", action="store_true", help="with --notes and no --dataset: "
+                 "keep the data table of the section being replaced (the same weights, whose "
+                 "datasets are not on this machine)")
   p.add_argument("--notes", default=None, help="replace the report section of this file")
   p.add_argument("--out", required=True)
   args = p.parse_args(argv)
+  if args.keep_data and (args.dataset or not args.notes):
+    p.error("--keep-data needs --notes and no --dataset")
+  kept = kept_data_table(args.notes) if args.keep_data else None
+  if args.keep_data and kept is None:
+    p.error(f"--keep-data: {args.notes} has no data table in its report section")
   os.makedirs(args.out, exist_ok=True)
   path = inference.default_model_path() if args.model == "default" else args.model
   model = inference.load_model(path)
@@ -337,6 +357,8 @@ def main(argv=None):
       report.append(f"| {os.path.basename(os.path.normpath(d))} | " + " | ".join(
           f"{sp[k]['records']} ({sp[k]['characters']})" for k in ("train", "val", "test")) + " |")
     report.append("")
+  if kept is not None:
+    report += [kept, ""]
   with open(os.path.join(args.out, "report.md"), "w") as f:
     f.write("\n".join(report))
   if args.notes:

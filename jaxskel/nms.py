@@ -13,12 +13,15 @@ scores and a validity mask; `soft_nms_numpy` is the plain loop it is tested agai
 are broken by the lowest flat index (x-major), in both.
 
 Peaks are voxels; `refine_peaks` (``NMSConfig.refine``) moves each to the vertex of a
-parabola fitted, per axis, to the logarithm of the map at the voxel and its two neighbours,
-as the map stood when that joint was picked (the input times the decays of the joints picked
-before it): the sub-voxel peak of a Gaussian blob, which is what the training targets are.
-The fit uses the map without the shape mask (a voxel beside the surface has a masked neighbour
-of probability 0, whose logarithm would pull every such joint half a voxel inward), and an
-axis whose three values do not make a maximum keeps its integer position.
+parabola fitted, per axis, to the logarithm of the map at the voxel and its two neighbours:
+the sub-voxel peak of a Gaussian blob, which is what the training targets are.  The fit is on
+the input map where its three values make a maximum along that axis, else on the map as it
+stood when the joint was picked (the input times the decays of the joints picked before it,
+a maximum by construction: a peak on a neighbour's flank), since a neighbour's decay would
+tilt a peak that has its own maximum away from that neighbour.  It uses the map without the
+shape mask (a voxel beside the surface has a masked neighbour of probability 0, whose
+logarithm would pull every such joint half a voxel inward), and an axis whose values make no
+maximum on either map keeps its integer position.
 """
 
 from __future__ import annotations
@@ -143,10 +146,11 @@ def refine_peaks(prob: np.ndarray, pos: np.ndarray, *, cfg: NMSConfig = NMSConfi
                  depth: np.ndarray | None = None) -> np.ndarray:
   """Sub-voxel offsets (K, 3) in [-0.5, 0.5] of the soft-NMS peaks `pos` (K, 3) (voxel
   indices, in the order they were picked) on `prob` (X, Y, Z): per axis the vertex of the
-  parabola through the logarithm of the map at the peak and its two neighbours, the map taken
-  as it stood when the peak was picked (`prob` times the decays of the peaks before it, with
-  their σ as `soft_nms` gives them).  An axis at the grid's edge, or whose three values are not
-  positive or do not make a maximum, gets 0.  Host NumPy: 7 voxels per peak."""
+  parabola through the logarithm of the map at the peak and its two neighbours, on `prob`
+  itself where those three values make a maximum, else on the map as it stood when the peak
+  was picked (`prob` times the decays of the peaks before it, with their σ as `soft_nms` gives
+  them).  An axis at the grid's edge, or whose three values are not positive or make no
+  maximum on either map, gets 0.  Host NumPy: 7 voxels per peak."""
   p = np.asarray(prob, np.float32)
   pos = np.asarray(pos, np.int64).reshape(-1, 3)
   d = None if depth is None else np.asarray(depth, np.float32)
@@ -159,21 +163,32 @@ def refine_peaks(prob: np.ndarray, pos: np.ndarray, *, cfg: NMSConfig = NMSConfi
   inv = np.zeros(len(pos), np.float32)
   for k, c in enumerate(pos):
     pts = np.clip(c + steps, 0, shape - 1)
-    v = p[pts[:, 0], pts[:, 1], pts[:, 2]].astype(np.float64)
+    raw = p[pts[:, 0], pts[:, 1], pts[:, 2]].astype(np.float64)
+    picked = raw
     if k:
       d2 = np.sum((pts[:, None, :] - pos[None, :k, :]).astype(np.float64) ** 2, axis=-1)
-      v = v * np.prod(1.0 - np.exp(-d2 * inv[None, :k]), axis=1)
+      picked = raw * np.prod(1.0 - np.exp(-d2 * inv[None, :k]), axis=1)
     sj = np.float32(cfg.sigma) if d is None else max(
         np.float32(cfg.sigma), np.float32(cfg.depth_scale) * d[tuple(c)])
     inv[k] = np.float32(1.0) / (np.float32(2.0) * sj * sj)
     for a in range(3):
       if not 0 < c[a] < shape[a] - 1:
         continue
-      c0, cp, cm = v[0], v[1 + a], v[4 + a]
-      if min(c0, cp, cm) <= 0:
-        continue
-      lm, l0, lp = np.log(cm), np.log(c0), np.log(cp)
-      curv = lm - 2.0 * l0 + lp
-      if curv < 0 and l0 >= max(lm, lp):
-        out[k, a] = float(np.clip(0.5 * (lm - lp) / curv, -0.5, 0.5))
+      for v in (raw, picked):
+        vertex = _log_parabola_vertex(v[4 + a], v[0], v[1 + a])
+        if vertex is not None:
+          out[k, a] = vertex
+          break
   return out
+
+
+def _log_parabola_vertex(cm: float, c0: float, cp: float) -> float | None:
+  """The vertex, in [-0.5, 0.5], of the parabola through (-1, log cm), (0, log c0), (1, log cp);
+  None unless the three are positive and c0 is their maximum with the parabola opening down."""
+  if min(cm, c0, cp) <= 0:
+    return None
+  lm, l0, lp = np.log(cm), np.log(c0), np.log(cp)
+  curv = lm - 2.0 * l0 + lp
+  if curv < 0 and l0 >= max(lm, lp):
+    return float(np.clip(0.5 * (lm - lp) / curv, -0.5, 0.5))
+  return None

@@ -126,33 +126,51 @@ def test_refine_recovers_the_centre_of_a_gaussian_blob():
     np.testing.assert_allclose(first[0] + off[0], centre, atol=2e-4)
 
 
-def test_refine_fits_the_map_as_it_stood_when_each_joint_was_picked():
-  """The second peak's fit is on the input times the first peak's decay (the map soft-NMS
-  picked it from), computed here over the whole array as `soft_nms_numpy` does; on the raw
-  input its neighbourhood would be a slope toward the first blob and the fit would land
-  elsewhere.  Also with a depth-scaled σ."""
-  shape = (24, 16, 16)
-  prob = (_gaussian(shape, (8.3, 8.0, 7.6), 2.0) + _gaussian(shape, (13.6, 8.2, 8.4), 2.0, 0.8))
+def _vertex(p, c, a):
+  e = np.eye(3, dtype=int)[a]
+  lm, l0, lp = (np.log(p[tuple(c + s * e)]) for s in (-1, 0, 1))
+  if lm - 2 * l0 + lp < 0 and l0 >= max(lm, lp):
+    return float(np.clip(0.5 * (lm - lp) / (lm - 2 * l0 + lp), -0.5, 0.5))
+  return None
+
+
+def test_refine_fits_the_input_map_else_the_map_each_joint_was_picked_from():
+  """Per axis: the input map's fit where it has a maximum at the peak; else (a peak on an
+  earlier peak's flank) the fit on the map soft-NMS picked it from, the input times the
+  earlier peaks' decays, computed here over the whole array as `soft_nms_numpy` does.  Two
+  separated blobs come back at their centres (a neighbour's decay does not tilt them); a broad
+  blob under a small σ gives flank peaks that need the decayed map.  Also with a depth-scaled
+  σ."""
+  shape = (28, 16, 16)
+  # 11.3 voxels apart: each blob's tail at the other is e^-16 of it; σ 6 decays it by 0.83.
+  two = (_gaussian(shape, (8.3, 8.0, 7.6), 2.0) + _gaussian(shape, (19.6, 8.2, 8.4), 2.0, 0.8))
+  cfg = NMSConfig(sigma=6.0, threshold=0.3)
+  pos, _ = nms.soft_nms_numpy(two, cfg=cfg)
+  assert len(pos) == 2
+  off = nms.refine_peaks(two, pos, cfg=cfg)
+  np.testing.assert_allclose(pos + off, [[8.3, 8.0, 7.6], [19.6, 8.2, 8.4]], atol=1e-4)
+  picked = two * (1 - np.exp(-np.sum((np.indices(shape).T - pos[0]).T ** 2, 0) / 72.0))
+  tilted = pos[1, 0] + _vertex(picked, pos[1], 0)
+  assert tilted - 19.6 > 0.05  # the decayed map's fit would have tilted it away
+  broad = _gaussian(shape, (11.7, 7.8, 8.2), 4.0)
   depth = np.full(shape, 3.0, np.float32)
-  for cfg, dmap in ((NMSConfig(sigma=2.0, threshold=0.1), None),
-                    (NMSConfig(sigma=1.0, threshold=0.1, depth_scale=0.9), depth)):
-    pos, _ = nms.soft_nms_numpy(prob, cfg=cfg, depth=dmap)
-    assert len(pos) >= 2
-    off = nms.refine_peaks(prob, pos, cfg=cfg, depth=dmap)
-    p = prob.copy()
+  used_decayed = 0
+  for cfg, dmap in ((NMSConfig(sigma=1.5, threshold=0.3), None),
+                    (NMSConfig(sigma=1.0, threshold=0.3, depth_scale=0.6), depth)):
+    pos, _ = nms.soft_nms_numpy(broad, cfg=cfg, depth=dmap)
+    assert len(pos) >= 3
+    off = nms.refine_peaks(broad, pos, cfg=cfg, depth=dmap)
+    p = broad.copy()
     axes = np.indices(shape, dtype=np.float64)
     for k, c in enumerate(pos):
-      want = np.zeros(3)
       for a in range(3):
-        e = np.eye(3, dtype=int)[a]
-        lm, l0, lp = (np.log(p[tuple(c + s * e)]) for s in (-1, 0, 1))
-        if lm - 2 * l0 + lp < 0 and l0 >= max(lm, lp):
-          want[a] = np.clip(0.5 * (lm - lp) / (lm - 2 * l0 + lp), -0.5, 0.5)
-      np.testing.assert_allclose(off[k], want, atol=1e-5)
+        raw, picked = _vertex(broad, c, a), _vertex(p, c, a)
+        used_decayed += raw is None and picked is not None
+        want = raw if raw is not None else (picked if picked is not None else 0.0)
+        assert off[k, a] == pytest.approx(want, abs=1e-5), (k, a)
       sj = max(cfg.sigma, cfg.depth_scale * (0 if dmap is None else dmap[tuple(c)]))
       p = p * (1 - np.exp(-sum((axes[a] - c[a]) ** 2 for a in range(3)) / (2 * sj * sj)))
-    raw = nms.refine_peaks(prob, pos[1:2], cfg=cfg, depth=dmap)
-    assert np.abs(raw[0] - off[1]).max() > 0.05  # the decay matters
+  assert used_decayed > 4  # the flank peaks: the fallback is exercised
 
 
 def test_refine_leaves_axes_it_cannot_fit():

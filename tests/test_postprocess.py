@@ -52,10 +52,9 @@ def test_two_blobs_give_two_joints_and_one_bone():
 
 
 def test_refine_moves_the_joints_to_the_blob_centres_and_keeps_the_tree():
-  """Blobs centred between voxels: voxel centres without `refine`, the blobs' centres (the
-  input joints to float rounding) with it; the same tree, scores and root either way, and the
-  mask (here the first blob's half, cutting through the second's neighbourhood) does not
-  pull the fit."""
+  """Blobs centred between voxels: voxel centres without `refine`, the blobs' centres (to
+  float rounding) with it; the same tree, scores and root either way, and the mask (cutting
+  through both blobs' neighbourhoods) does not pull the fit."""
   centres = CENTRES + np.array([[0.3, -0.2, 0.45], [-0.3, -0.2, 0.45]])
   grid = np.stack(np.meshgrid(*[np.arange(n, dtype=np.float64) for n in SHAPE],
                               indexing="ij"), -1)
@@ -68,15 +67,8 @@ def test_refine_moves_the_joints_to_the_blob_centres_and_keeps_the_tree():
                                     nms_cfg=dataclasses.replace(cfg, refine=True))
   np.testing.assert_array_equal(plain[0], np.round(plain[0]))
   np.testing.assert_array_equal(np.round(fine[0]), plain[0])
-  first = int(np.argmax(fine[2]))  # picked first: the input map's own peak, exactly
-  np.testing.assert_allclose(fine[0][first], centres[np.argmin(
-      np.linalg.norm(centres - fine[0][first], axis=1))], atol=1e-4)
-  # The second is fitted on the map after the first one's decay (σ 3 at 6.4 voxels: a factor
-  # 0.90 on its near side, 0.93 on its far side), which tilts it outward by < 0.1 voxel.
-  second = fine[0][1 - first]
-  want = centres[np.argmin(np.linalg.norm(centres - second, axis=1))]
-  assert np.linalg.norm(second - want) < 0.1
-  assert np.linalg.norm(second - want) < np.linalg.norm(plain[0][1 - first] - want) / 4
+  np.testing.assert_allclose(sorted(map(tuple, fine[0])), sorted(map(tuple, centres)),
+                             atol=1e-4)
   for a, b in zip(plain[1:], fine[1:]):
     np.testing.assert_array_equal(a, b)
   edge = mask.copy()

@@ -91,3 +91,19 @@ def test_replace_section_keeps_the_rest(tmp_path):
   q = tmp_path / "OTHER.md"
   q.write_text("no markers")
   assert not report.replace_section(str(q), "x", "c") and q.read_text() == "no markers"
+
+
+def test_kept_data_table_is_the_sections_own(tmp_path):
+  """--keep-data: the data table of the section being replaced, up to the next heading or the
+  section's end, and None where the section or its table is missing."""
+  table = "### Data\n\n| dataset | train |\n|---|---|\n| a-48 | 3 (1) |"
+  p = tmp_path / "NOTES.md"
+  p.write_text(f"# a\n\n### Data\n\nnot this\n\n{report.BEGIN}\n### Held-out results\n\nx\n\n"
+               f"{table}\n\n### Later\n\ny\n{report.END}\n")
+  assert report.kept_data_table(str(p)) == table
+  p.write_text(f"{report.BEGIN}\n{table}\n{report.END}\n")
+  assert report.kept_data_table(str(p)) == table
+  p.write_text(f"### Data\n{report.BEGIN}\nno table\n{report.END}\n")
+  assert report.kept_data_table(str(p)) is None
+  p.write_text("no markers\n### Data\n")
+  assert report.kept_data_table(str(p)) is None
