@@ -13,6 +13,11 @@ traced), the MST and the metrics run per (σ, threshold, depth scale), through
 
     rows = tune(characters, model=model, grid=TuneGrid())
     best = best_row(rows, metric="cd_joint")
+
+`tune_characters` keeps the per-character rows (`summarize` averages them, as `tune` does;
+`jaxskel tune --per-character CSV` writes them, `read_per_character` reads them back);
+`paired(per_character, {"sigma": 1.25}, {"sigma": 1.5})` is the mean paired difference of two
+points with its standard error, what a decision between them needs (docs/LOG.md's rules).
 """
 
 from __future__ import annotations
@@ -73,17 +78,18 @@ class TuneGrid:
 KEYS = ("bandwidth", "control", "sigma", "threshold", "depth_scale", "refine")
 
 
-def tune(characters: Iterable[tuple[str, Mesh, Skeleton]], *, model: predict.LoadedModel,
-         grid: TuneGrid = TuneGrid(),
-         base: postprocess.PredictConfig = postprocess.PredictConfig(),
-         log: Callable[[str], None] | None = None) -> list[dict]:
-  """Mean metrics over `characters` ((name, mesh, reference skeleton) triples) for every grid
-  point.  Returns rows {bandwidth, control, sigma, threshold, depth_scale, refine, joints (mean
-  predicted count), *metrics.COLUMNS}, in grid order."""
+def tune_characters(characters: Iterable[tuple[str, Mesh, Skeleton]], *,
+                    model: predict.LoadedModel, grid: TuneGrid = TuneGrid(),
+                    base: postprocess.PredictConfig = postprocess.PredictConfig(),
+                    log: Callable[[str], None] | None = None) -> list[dict]:
+  """Per-character metrics at every grid point: rows {name, bandwidth, control, sigma,
+  threshold, depth_scale, refine, joints, ref_joints, *metrics.COLUMNS}, characters in the
+  given order, each character's points in grid order.  What `tune` averages, and what a
+  paired comparison of two points (`paired`) needs."""
   from jaxskel import features
 
   log = log or (lambda m: None)
-  per_point: dict[tuple, list[dict]] = {}
+  out: list[dict] = []
   count = 0
   for name, mesh, ref in characters:
     count += 1
@@ -108,8 +114,29 @@ def tune(characters: Iterable[tuple[str, Mesh, Skeleton]], *, model: predict.Loa
             sk = postprocess.skeleton_from_maps(jp, bp, volume, plane=plane, cfg=cfg,
                                                 centroid_input=mesh.vertices.mean(0))
           m = metrics.evaluate(sk, ref, mesh, ref_diameter=diam)
-          per_point.setdefault((bw, c, s, t, k, r), []).append({**m, "joints": sk.num_joints})
+          out.append({"name": name, "bandwidth": bw, "control": c, "sigma": s, "threshold": t,
+                      "depth_scale": k, "refine": r, "joints": sk.num_joints,
+                      "ref_joints": ref.num_joints, **{key: m[key] for key in metrics.COLUMNS}})
     log(f"{name}: done ({count})")
+  return out
+
+
+def tune(characters: Iterable[tuple[str, Mesh, Skeleton]], *, model: predict.LoadedModel,
+         grid: TuneGrid = TuneGrid(),
+         base: postprocess.PredictConfig = postprocess.PredictConfig(),
+         log: Callable[[str], None] | None = None) -> list[dict]:
+  """Mean metrics over `characters` ((name, mesh, reference skeleton) triples) for every grid
+  point.  Returns rows {bandwidth, control, sigma, threshold, depth_scale, refine, joints (mean
+  predicted count), *metrics.COLUMNS, characters}, in grid order."""
+  return summarize(tune_characters(characters, model=model, grid=grid, base=base, log=log),
+                   grid=grid)
+
+
+def summarize(per_character: list[dict], *, grid: TuneGrid) -> list[dict]:
+  """`tune`'s rows from `tune_characters`' rows: the mean of each grid point."""
+  per_point: dict[tuple, list[dict]] = {}
+  for row in per_character:
+    per_point.setdefault(tuple(row[k] for k in KEYS), []).append(row)
   if not per_point:
     raise JaxskelError("tune: no characters")
   rows = []
@@ -118,10 +145,43 @@ def tune(characters: Iterable[tuple[str, Mesh, Skeleton]], *, model: predict.Loa
     rs = per_point[(bw, c, s, t, k, r)]
     rows.append({"bandwidth": bw, "control": c, "sigma": s, "threshold": t, "depth_scale": k,
                  "refine": r,
-                 "joints": float(np.mean([r["joints"] for r in rs])),
-                 **{k: float(np.mean([r[k] for r in rs])) for k in metrics.COLUMNS},
+                 "joints": float(np.mean([x["joints"] for x in rs])),
+                 **{key: float(np.mean([x[key] for x in rs])) for key in metrics.COLUMNS},
                  "characters": len(rs)})
   return rows
+
+
+def paired(per_character: list[dict], a: dict, b: dict, *, metric: str = "cd_joint") -> dict:
+  """Point `a` against point `b` (each a dict of grid values, e.g. {"sigma": 1.25}; keys it
+  leaves out must have one value in the rows) over the same characters: {mean_a, mean_b,
+  diff (a − b, mean over characters), se (its standard error), better (characters where `a`
+  is better: lower for distances, higher for rates), n}."""
+  if metric not in metrics.COLUMNS + ("joints",):
+    raise JaxskelError(f"tune: unknown metric {metric!r}; one of {', '.join(metrics.COLUMNS)}")
+
+  def pick(point):
+    unknown = set(point) - set(KEYS)
+    if unknown:
+      raise JaxskelError(f"tune: no grid key {sorted(unknown)[0]!r}; keys: {', '.join(KEYS)}")
+    got: dict[str, float] = {}
+    for row in per_character:
+      if all(row[k] == v for k, v in point.items()):
+        if row["name"] in got:
+          raise JaxskelError(f"tune: point {point} matches several grid points of "
+                             f"{row['name']}: name every key that varies")
+        got[row["name"]] = float(row[metric])
+    return got
+
+  va, vb = pick(a), pick(b)
+  names = [n for n in va if n in vb]
+  if len(names) < 2:
+    raise JaxskelError(f"tune: {len(names)} characters at both points; need 2")
+  xa, xb = np.array([va[n] for n in names]), np.array([vb[n] for n in names])
+  d = xa - xb
+  lower = metric.startswith("cd_") or metric == "joints"
+  return {"mean_a": float(xa.mean()), "mean_b": float(xb.mean()), "diff": float(d.mean()),
+          "se": float(d.std(ddof=1) / np.sqrt(len(d))),
+          "better": int(np.sum(d < 0) if lower else np.sum(d > 0)), "n": len(names)}
 
 
 def best_row(rows: list[dict], *, metric: str = "cd_joint") -> dict:
@@ -132,18 +192,51 @@ def best_row(rows: list[dict], *, metric: str = "cd_joint") -> dict:
   return (min if lower else max)(rows, key=lambda r: r[metric])
 
 
+def write_csv(rows: list[dict], path: str | os.PathLike) -> None:
+  """The rows as CSV at `path` (floats to 5 decimals), written atomically."""
+  from jaxskel.io import atomic
+
+  buf = io.StringIO()
+  w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+  w.writeheader()
+  w.writerows([{k: (round(v, 5) if isinstance(v, float) else v) for k, v in r.items()}
+               for r in rows])
+  atomic.write_text(os.fspath(path), buf.getvalue())
+
+
+def read_per_character(path: str | os.PathLike) -> list[dict]:
+  """`tune_characters` rows back from the CSV `jaxskel tune --per-character` wrote: numbers
+  as floats (granularity ``auto`` kept), ``refine`` as a bool, ``name`` as text."""
+  from jaxskel.errors import InputError
+
+  path = os.fspath(path)
+  try:
+    with open(path, newline="", encoding="utf-8") as f:
+      raw = list(csv.DictReader(f))
+  except (OSError, UnicodeDecodeError, csv.Error) as e:
+    raise InputError(path, f"unreadable ({type(e).__name__})") from None
+  need = ("name",) + KEYS + metrics.COLUMNS
+  out = []
+  for i, r in enumerate(raw, 2):
+    if any(r.get(k) in (None, "") for k in need):
+      raise InputError(path, f"line {i}: not a per-character row (needs {', '.join(need)})")
+    try:
+      row = {k: (v if k == "name" else v == "True" if k == "refine" else
+                 postprocess.check_control(v) if k == "control" else float(v))
+             for k, v in r.items()}
+    except (ValueError, JaxskelError):
+      raise InputError(path, f"line {i}: a value is not a number") from None
+    out.append(row)
+  return out
+
+
 def write_table(rows: list[dict], path: str | os.PathLike) -> str:
   """CSV at `path` and the Markdown table beside it (``.md``); returns the Markdown."""
   from jaxskel.io import atomic
 
   path = os.fspath(path)
   head = list(rows[0])
-  buf = io.StringIO()
-  w = csv.DictWriter(buf, fieldnames=head)
-  w.writeheader()
-  w.writerows([{k: (round(v, 5) if isinstance(v, float) else v) for k, v in r.items()}
-               for r in rows])
-  atomic.write_text(path, buf.getvalue())
+  write_csv(rows, path)
   md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
   md += ["| " + " | ".join(f"{r[k]:.4g}" if isinstance(r[k], float) else str(r[k]) for k in head)
          + " |" for r in rows]

@@ -108,6 +108,68 @@ def test_cli_tune_writes_the_table(tiny_model, tmp_path, capsys):
   assert cli.main(["tune", "--data", str(data), "--checkpoint", str(model_dir), "-o", str(out),
                    "--controls", "0.02,2"]) == 2
   assert "granularities" in capsys.readouterr().err
+  per = tmp_path / "per.csv"
+  assert cli.main(["tune", "--data", str(data), "--checkpoint", str(model_dir), "-o", str(out),
+                   "--sigmas", "3,5", "--thresholds", "0.013", "--controls", "0.02",
+                   "--per-character", str(per)]) == 0
+  lines = per.read_text().splitlines()
+  assert lines[0].startswith("name,bandwidth,control,sigma,threshold,depth_scale,refine,joints,"
+                             "ref_joints,cd_joint") and len(lines) == 3
+  assert [line.split(",")[0] for line in lines[1:]] == ["h", "h"]
+  back = tune.read_per_character(per)
+  assert [(r["name"], r["sigma"], r["refine"], r["control"]) for r in back] == [
+      ("h", 3.0, False, 0.02), ("h", 5.0, False, 0.02)]
+  assert back[0]["cd_joint"] == pytest.approx(float(lines[1].split(",")[9]))
+  (tmp_path / "bad.csv").write_text("name,sigma\nh,3\n")
+  with pytest.raises(JaxskelError, match="not a per-character row"):
+    tune.read_per_character(tmp_path / "bad.csv")
+  capsys.readouterr()
+  assert cli.main(["tune", "--data", str(data), "--checkpoint", str(model_dir), "-o", str(out),
+                   "--per-character", str(out)]) == 2
+  assert "two different outputs" in capsys.readouterr().err
   assert cli.main(["tune", "--data", str(data), "--checkpoint", str(model_dir), "-o", str(out),
                    "--refines", "maybe"]) == 2
   assert "expected comma-separated 0/1" in capsys.readouterr().err
+
+
+def test_per_character_rows_average_to_the_table_and_pair_up(tiny_model):
+  """`tune_characters` gives one row per character and grid point; their means are `tune`'s
+  rows; `paired` is the mean and standard error of the per-character differences, computed
+  here directly, with `better` counting lower distances and higher rates."""
+  mesh, ref = capsule_humanoid(sections=8)
+  mesh2, ref2 = capsule_humanoid(sections=6)
+  mesh3, ref3 = capsule_humanoid(sections=10)
+  chars = [("a", mesh, ref), ("b", mesh2, ref2), ("c", mesh3, ref3)]
+  base = predict.PredictConfig(nms=nms.NMSConfig(max_joints=12))
+  grid = tune.TuneGrid(sigmas=(1.5, 3.0), thresholds=(0.013,), controls=(0.02, 0.4),
+                       refines=(False, True))
+  per = tune.tune_characters(chars, model=tiny_model, grid=grid, base=base)
+  assert len(per) == 3 * grid.size
+  assert [r["name"] for r in per[::grid.size]] == ["a", "b", "c"]
+  assert {r["ref_joints"] for r in per if r["name"] == "b"} == {ref2.num_joints}
+  rows = tune.summarize(per, grid=grid)
+  assert rows == tune.tune(chars, model=tiny_model, grid=grid, base=base)
+  for row in rows:
+    mine = [r for r in per if all(r[k] == row[k] for k in tune.KEYS)]
+    assert len(mine) == 3 and row["characters"] == 3
+    assert row["cd_joint"] == pytest.approx(np.mean([r["cd_joint"] for r in mine]))
+  a, b = {"sigma": 1.5, "control": 0.02, "refine": True}, {"sigma": 3.0, "control": 0.4,
+                                                           "refine": False}
+  pick = lambda p, m: np.array([next(r[m] for r in per if r["name"] == n and all(
+      r[k] == v for k, v in p.items())) for n in "abc"])
+  for metric in ("cd_joint", "mr_ref"):
+    got = tune.paired(per, a, b, metric=metric)
+    d = pick(a, metric) - pick(b, metric)
+    assert got["n"] == 3
+    assert got["diff"] == pytest.approx(d.mean()) and got["mean_a"] == pytest.approx(
+        pick(a, metric).mean())
+    assert got["se"] == pytest.approx(d.std(ddof=1) / np.sqrt(3))
+    assert got["better"] == int(np.sum(d < 0) if metric == "cd_joint" else np.sum(d > 0))
+  with pytest.raises(JaxskelError, match="several grid points"):
+    tune.paired(per, {"sigma": 1.5}, b)
+  with pytest.raises(JaxskelError, match="no grid key"):
+    tune.paired(per, {"nms_sigma": 1.5}, b)
+  with pytest.raises(JaxskelError, match="unknown metric"):
+    tune.paired(per, a, b, metric="speed")
+  with pytest.raises(JaxskelError, match="0 characters"):
+    tune.paired(per, {**a, "sigma": 9.0}, b)

@@ -146,7 +146,11 @@ def cmd_tune(args) -> int:
     pass  # reported below, by tune.characters_in
   check_out(args.output, (".csv",), "table")
   check_out(md, what="table (.md beside the .csv)")
-  distinct_outputs(args.output, md)
+  outputs = [args.output, md]
+  if args.per_character:
+    check_out(args.per_character, (".csv",), "per-character table")
+    outputs.append(args.per_character)
+  distinct_outputs(*outputs)
   working_on(args, path)
   model = inference.load_model(path)
   given = {k: getattr(args, k) for k in ("sigmas", "thresholds", "controls", "bandwidths",
@@ -160,10 +164,13 @@ def cmd_tune(args) -> int:
   from jaxskel.progress import Progress
 
   bar = Progress(len(chars), "tuning", unit="characters")
-  rows = warn_features(lambda: tune.tune(chars, model=model, grid=grid,
-                                         log=lambda m: bar.update(extra=m.split(":")[0])))
+  per_char = warn_features(lambda: tune.tune_characters(
+      chars, model=model, grid=grid, log=lambda m: bar.update(extra=m.split(":")[0])))
   bar.close()
+  rows = tune.summarize(per_char, grid=grid)
   print(tune.write_table(rows, args.output), end="")
+  if args.per_character:
+    tune.write_csv(per_char, args.per_character)
   best = tune.best_row(rows, metric=args.metric)
   point = {k: f"{best[k]:g}" for k in tune.KEYS if k != "control"}
   point["control"] = postprocess.format_control(best["control"])
@@ -226,6 +233,9 @@ def add_tune(sub, common) -> None:
   p.add_argument("--refines", type=bools, default=None, help="sub-voxel joint positions "
                  "(soft-NMS peaks refined by a log-parabola fit), e.g. 0,1 (default 0)")
   p.add_argument("--metric", default="cd_joint", help="the metric that picks the best point")
+  p.add_argument("--per-character", default=None, metavar="CSV", help="also write every "
+                 "character's metrics at every grid point (for paired comparisons, "
+                 "jaxskel.tune.paired)")
   p.add_argument("--limit", type=int, default=None, help="the first N characters only")
   p.set_defaults(run=cmd_tune)
 
