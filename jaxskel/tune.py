@@ -127,7 +127,8 @@ def tune(characters: Iterable[tuple[str, Mesh, Skeleton]], *, model: predict.Loa
          log: Callable[[str], None] | None = None) -> list[dict]:
   """Mean metrics over `characters` ((name, mesh, reference skeleton) triples) for every grid
   point.  Returns rows {bandwidth, control, sigma, threshold, depth_scale, refine, joints (mean
-  predicted count), *metrics.COLUMNS, characters}, in grid order."""
+  predicted count), *metrics.COLUMNS, ref_joints (the references' mean count), characters},
+  in grid order."""
   return summarize(tune_characters(characters, model=model, grid=grid, base=base, log=log),
                    grid=grid)
 
@@ -147,6 +148,7 @@ def summarize(per_character: list[dict], *, grid: TuneGrid) -> list[dict]:
                  "refine": r,
                  "joints": float(np.mean([x["joints"] for x in rs])),
                  **{key: float(np.mean([x[key] for x in rs])) for key in metrics.COLUMNS},
+                 "ref_joints": float(np.mean([x["ref_joints"] for x in rs])),
                  "characters": len(rs)})
   return rows
 
@@ -184,10 +186,20 @@ def paired(per_character: list[dict], a: dict, b: dict, *, metric: str = "cd_joi
           "better": int(np.sum(d < 0) if lower else np.sum(d > 0)), "n": len(names)}
 
 
-def best_row(rows: list[dict], *, metric: str = "cd_joint") -> dict:
-  """The row with the lowest `metric` (distances) or the highest (match rates, IoU...)."""
+def best_row(rows: list[dict], *, metric: str = "cd_joint",
+             max_joints_ratio: float | None = None) -> dict:
+  """The row with the lowest `metric` (distances) or the highest (match rates, IoU...).
+  `max_joints_ratio`: only rows predicting at most that many times the references' mean joint
+  count are eligible (a small σ lowers CD-joint by flooding every limb with joints)."""
   if metric not in metrics.COLUMNS:
     raise JaxskelError(f"tune: unknown metric {metric!r}; one of {', '.join(metrics.COLUMNS)}")
+  if max_joints_ratio is not None:
+    if not max_joints_ratio > 0:
+      raise JaxskelError(f"tune: max_joints_ratio must be > 0, got {max_joints_ratio}")
+    rows = [r for r in rows if r["joints"] <= max_joints_ratio * r["ref_joints"]]
+    if not rows:
+      raise JaxskelError(f"tune: no grid point predicts at most {max_joints_ratio:g}× the "
+                         "references' joints")
   lower = metric.startswith("cd_")
   return (min if lower else max)(rows, key=lambda r: r[metric])
 

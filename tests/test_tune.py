@@ -79,6 +79,17 @@ def test_table_and_bad_grids(tmp_path):
   assert tune.TuneGrid(refines=(np.True_, False)).refines == (True, False)
   with pytest.raises(JaxskelError, match="unknown metric"):
     tune.best_row(rows, metric="speed")
+  # Eligibility by joint count: the flooding point (4× the references) is passed over.
+  grid_rows = [{**rows[0], "sigma": s, "joints": j, "ref_joints": 10.0, "cd_joint": cd}
+               for s, j, cd in ((1.0, 40.0, 2.0), (1.5, 12.0, 2.5), (2.0, 8.0, 3.0))]
+  assert tune.best_row(grid_rows)["sigma"] == 1.0
+  assert tune.best_row(grid_rows, max_joints_ratio=1.25)["sigma"] == 1.5
+  assert tune.best_row(grid_rows, max_joints_ratio=1.2)["sigma"] == 1.5
+  assert tune.best_row(grid_rows, max_joints_ratio=0.8)["sigma"] == 2.0
+  with pytest.raises(JaxskelError, match="no grid point predicts at most 0.5"):
+    tune.best_row(grid_rows, max_joints_ratio=0.5)
+  with pytest.raises(JaxskelError, match="must be > 0"):
+    tune.best_row(grid_rows, max_joints_ratio=float("nan"))
 
 
 def test_cli_tune_writes_the_table(tiny_model, tmp_path, capsys):
@@ -104,14 +115,15 @@ def test_cli_tune_writes_the_table(tiny_model, tmp_path, capsys):
   assert [line.split(",")[4] for line in lines[1:]] == ["0.0"] * 2 + ["0.5"] * 2 + [
       "0.0"] * 2 + ["0.5"] * 2
   assert [line.split(",")[5] for line in lines[1:]] == ["False", "True"] * 4
-  assert "best cd_joint" in capsys.readouterr().out
+  out_text = capsys.readouterr().out
+  assert "best cd_joint" in out_text and "the references 1" in out_text
   assert cli.main(["tune", "--data", str(data), "--checkpoint", str(model_dir), "-o", str(out),
                    "--controls", "0.02,2"]) == 2
   assert "granularities" in capsys.readouterr().err
   per = tmp_path / "per.csv"
   assert cli.main(["tune", "--data", str(data), "--checkpoint", str(model_dir), "-o", str(out),
                    "--sigmas", "3,5", "--thresholds", "0.013", "--controls", "0.02",
-                   "--per-character", str(per)]) == 0
+                   "--per-character", str(per), "--max-joints-ratio", "100"]) == 0
   lines = per.read_text().splitlines()
   assert lines[0].startswith("name,bandwidth,control,sigma,threshold,depth_scale,refine,joints,"
                              "ref_joints,cd_joint") and len(lines) == 3
@@ -124,6 +136,10 @@ def test_cli_tune_writes_the_table(tiny_model, tmp_path, capsys):
   with pytest.raises(JaxskelError, match="not a per-character row"):
     tune.read_per_character(tmp_path / "bad.csv")
   capsys.readouterr()
+  assert cli.main(["tune", "--data", str(data), "--checkpoint", str(model_dir), "-o", str(out),
+                   "--sigmas", "3", "--thresholds", "0.013", "--controls", "0.02",
+                   "--max-joints-ratio", "0.001"]) == 2
+  assert "no grid point predicts at most 0.001" in capsys.readouterr().err
   assert cli.main(["tune", "--data", str(data), "--checkpoint", str(model_dir), "-o", str(out),
                    "--per-character", str(out)]) == 2
   assert "two different outputs" in capsys.readouterr().err

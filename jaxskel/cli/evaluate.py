@@ -171,12 +171,13 @@ def cmd_tune(args) -> int:
   print(tune.write_table(rows, args.output), end="")
   if args.per_character:
     tune.write_csv(per_char, args.per_character)
-  best = tune.best_row(rows, metric=args.metric)
+  best = tune.best_row(rows, metric=args.metric, max_joints_ratio=args.max_joints_ratio)
   point = {k: f"{best[k]:g}" for k in tune.KEYS if k != "control"}
   point["control"] = postprocess.format_control(best["control"])
   print(f"best {args.metric}: {best[args.metric]:.3f} at "
         + ", ".join(f"{k} {point[k]}" for k in tune.KEYS)
-        + f" ({best['joints']:.1f} joints on average); wrote {args.output}")
+        + f" ({best['joints']:.1f} joints on average, the references {best['ref_joints']:.1f});"
+        f" wrote {args.output}")
   return 0
 
 
@@ -233,6 +234,9 @@ def add_tune(sub, common) -> None:
   p.add_argument("--refines", type=bools, default=None, help="sub-voxel joint positions "
                  "(soft-NMS peaks refined by a log-parabola fit), e.g. 0,1 (default 0)")
   p.add_argument("--metric", default="cd_joint", help="the metric that picks the best point")
+  p.add_argument("--max-joints-ratio", type=float, default=None, metavar="R",
+                 help="the best point only among those predicting at most R times the "
+                 "references' mean joint count (e.g. 1.25)")
   p.add_argument("--per-character", default=None, metavar="CSV", help="also write every "
                  "character's metrics at every grid point (for paired comparisons, "
                  "jaxskel.tune.paired)")
