@@ -118,6 +118,10 @@ def test_predict_without_a_model_is_one_line_and_writes_nothing(tmp_path, monkey
   assert len(lines) == 1 and lines[0].startswith("jaxskel: error: predict: no model"), lines
   assert "--checkpoint" in lines[0] and str(out) in lines[0]
   assert captured.out == "" and list(tmp_path.iterdir()) == []
+  # `--checkpoint default` names the same (missing) model, as in evaluate and tune.
+  assert cli.main(["predict", str(EXAMPLES / "humanoid.obj"), "-o", str(out), "--checkpoint",
+                   "default"]) == 2
+  assert capsys.readouterr().err.startswith("jaxskel: error: predict: no model")
 
 
 def test_predict_program_ends_without_finalisation_but_says_everything(tmp_path):

@@ -193,6 +193,22 @@ def floats(text: str) -> tuple[float, ...]:
     raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
 
 
+def model_path(value: str | None, *, command: str, unwritten: str = "") -> str:
+  """`--checkpoint` as every command takes it: a workdir or model folder, or None / "default"
+  for the shipped model (a one-line error where this installation ships none; `unwritten`
+  says what the command therefore did not write)."""
+  from jaxskel import inference
+
+  if value is not None and value != "default":
+    return value
+  path = inference.default_model_path()
+  if path is None:
+    raise JaxskelError(f"{command}: no model: this installation has no default model "
+                       f"(jaxskel/assets/default_model is missing){unwritten}; pass --checkpoint "
+                       "WORKDIR to use a model you trained with `jaxskel train`")
+  return path
+
+
 def bools(text: str) -> tuple[bool, ...]:
   """argparse type: comma-separated on/off values (0/1, no/yes, false/true, off/on)."""
   table = {"0": False, "no": False, "false": False, "off": False,

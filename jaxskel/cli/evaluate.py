@@ -10,7 +10,7 @@ from typing import Callable
 from jaxskel.cli.common import control as control_type
 from jaxskel.cli.common import controls as controls_type
 from jaxskel.cli.common import (bools, check_out, distinct_outputs, floats, load_cfg, load_mesh,
-                                warn_as_lines, warn_features, working_on)
+                                model_path, warn_as_lines, warn_features, working_on)
 from jaxskel.errors import InputError, JaxskelError
 
 
@@ -50,12 +50,7 @@ def evaluation_predictor(args) -> tuple[Callable, str]:
     from jaxskel import inference as predict_lib
     from jaxskel import mst
 
-    path = args.checkpoint
-    if path == "default":
-      path = predict_lib.default_model_path()
-      if path is None:
-        raise JaxskelError("evaluate: --checkpoint default: this installation has no default "
-                           "model; pass a training workdir or an exported model")
+    path = model_path(args.checkpoint, command="evaluate")
     model = predict_lib.load_model(path)
     # the model's tuned post-processing (its card), with the ablation switches on top
     cfg = dataclasses.replace(predict_lib.model_config(model),
@@ -132,9 +127,7 @@ def cmd_evaluate(args) -> int:
 def cmd_tune(args) -> int:
   from jaxskel import inference, postprocess, tune
 
-  path = inference.default_model_path() if args.checkpoint == "default" else args.checkpoint
-  if path is None:
-    raise JaxskelError("tune: no model ships with this installation; pass --checkpoint DIR")
+  path = model_path(args.checkpoint, command="tune")
   from jaxskel.io import atomic
   from jaxskel.io import rig as rig_lib
 

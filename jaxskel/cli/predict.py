@@ -22,8 +22,8 @@ import numpy as np
 
 from jaxskel.cli.common import control as control_type
 from jaxskel.cli.common import (OUT_OF_MEMORY, WarningLines, check_out, distinct_outputs,
-                                internal_error, load_mesh, out_of_memory, warn_features,
-                                working_on)
+                                internal_error, load_mesh, model_path, out_of_memory,
+                                warn_features, working_on)
 from jaxskel.errors import InputError, JaxskelError
 
 SUMMARY_COLUMNS = ("mesh", "output", "status", "joints", "seconds", "warnings", "error")
@@ -282,15 +282,8 @@ def write_summary(path: str, rows: list[dict]) -> None:
 
 
 def _model_path(args) -> str:
-  from jaxskel import inference as predict_lib
-
-  model_path = args.checkpoint or predict_lib.default_model_path()
-  if model_path is None:
-    raise JaxskelError("predict: no model: this installation ships none (jaxskel/assets/"
-                       f"default_model is missing), so nothing was predicted and {args.output} "
-                       "was not written; pass --checkpoint WORKDIR to use a model you trained "
-                       "with `jaxskel train`")
-  return model_path
+  return model_path(args.checkpoint, command="predict",
+                    unwritten=f", so nothing was predicted and {args.output} was not written")
 
 
 def cmd_predict(args) -> int:
@@ -395,7 +388,7 @@ def add_predict(sub, common) -> None:
   p.add_argument("-o", "--output", required=True, help="output .glb, .json, .txt or .bvh "
                  "(a folder for a batch)")
   p.add_argument("--checkpoint", default=None, help="a training workdir, its checkpoints folder "
-                 "or an exported model (default: the model shipped with jaxskel)")
+                 "or an exported model (default, or 'default': the model shipped with jaxskel)")
   p.add_argument("--control", type=control_type, default=None, help="granularity in [0, 1]: "
                  "larger values give coarser skeletons; 'auto': the rig the model's training "
                  "data gives such a shape (default: the model's tuned value)")
