@@ -128,6 +128,7 @@ def test_cli_tune_writes_the_table(tiny_model, tmp_path, capsys):
   assert lines[0].startswith("name,bandwidth,control,sigma,threshold,depth_scale,refine,joints,"
                              "ref_joints,cd_joint") and len(lines) == 3
   assert [line.split(",")[0] for line in lines[1:]] == ["h", "h"]
+  assert [line.split(",")[6] for line in lines[1:]] == ["False", "False"]  # the card's (none)
   back = tune.read_per_character(per)
   assert [(r["name"], r["sigma"], r["refine"], r["control"]) for r in back] == [
       ("h", 3.0, False, 0.02), ("h", 5.0, False, 0.02)]
@@ -143,6 +144,12 @@ def test_cli_tune_writes_the_table(tiny_model, tmp_path, capsys):
   assert cli.main(["tune", "--data", str(data), "--checkpoint", str(model_dir), "-o", str(out),
                    "--per-character", str(out)]) == 2
   assert "two different outputs" in capsys.readouterr().err
+  refined = tmp_path / "refined"  # a card with refine: tune refines unless told otherwise
+  predict.export_model(tiny_model, refined, card={"nms": {"refine": True}})
+  assert cli.main(["tune", "--data", str(data), "--checkpoint", str(refined), "-o", str(out),
+                   "--sigmas", "3", "--thresholds", "0.013", "--controls", "0.02",
+                   "--per-character", str(per)]) == 0
+  assert [r["refine"] for r in tune.read_per_character(per)] == [True]
   assert cli.main(["tune", "--data", str(data), "--checkpoint", str(model_dir), "-o", str(out),
                    "--refines", "maybe"]) == 2
   assert "expected comma-separated 0/1" in capsys.readouterr().err

@@ -148,7 +148,9 @@ def cmd_tune(args) -> int:
   model = inference.load_model(path)
   given = {k: getattr(args, k) for k in ("sigmas", "thresholds", "controls", "bandwidths",
                                      "depth_scales", "refines") if getattr(args, k) is not None}
-  grid = tune.TuneGrid(**given)  # the rest: TuneGrid's defaults
+  # refinement: as the model's card has it unless asked (the rest: TuneGrid's defaults)
+  given.setdefault("refines", (inference.model_config(model).nms.refine,))
+  grid = tune.TuneGrid(**given)
   if args.limit is not None and args.limit < 1:
     raise JaxskelError(f"--limit must be at least 1, got {args.limit}")
   working_on(args, args.data)
@@ -225,7 +227,8 @@ def add_tune(sub, common) -> None:
                  "a joint's σ is max(σ, scale × its depth inside the shape in voxels) "
                  "(default 0: constant σ)")
   p.add_argument("--refines", type=bools, default=None, help="sub-voxel joint positions "
-                 "(soft-NMS peaks refined by a log-parabola fit), e.g. 0,1 (default 0)")
+                 "(soft-NMS peaks refined by a log-parabola fit), e.g. 0,1 (default: as the "
+                 "model's card has it)")
   p.add_argument("--metric", default="cd_joint", help="the metric that picks the best point")
   p.add_argument("--max-joints-ratio", type=float, default=None, metavar="R",
                  help="the best point only among those predicting at most R times the "
