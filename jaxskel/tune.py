@@ -153,20 +153,22 @@ def summarize(per_character: list[dict], *, grid: TuneGrid) -> list[dict]:
   return rows
 
 
-def paired(per_character: list[dict], a: dict, b: dict, *, metric: str = "cd_joint") -> dict:
+def paired(per_character: list[dict], a: dict, b: dict, *, metric: str = "cd_joint",
+           other: list[dict] | None = None) -> dict:
   """Point `a` against point `b` (each a dict of grid values, e.g. {"sigma": 1.25}; keys it
   leaves out must have one value in the rows) over the same characters: {mean_a, mean_b,
   diff (a − b, mean over characters), se (its standard error), better (characters where `a`
-  is better: lower for distances, higher for rates), n}."""
+  is better: lower for distances, higher for rates), n}.  `other`: `b` is taken from these
+  rows instead (another model's `tune_characters` on the same characters)."""
   if metric not in metrics.COLUMNS + ("joints",):
     raise JaxskelError(f"tune: unknown metric {metric!r}; one of {', '.join(metrics.COLUMNS)}")
 
-  def pick(point):
+  def pick(point, rows):
     unknown = set(point) - set(KEYS)
     if unknown:
       raise JaxskelError(f"tune: no grid key {sorted(unknown)[0]!r}; keys: {', '.join(KEYS)}")
     got: dict[str, float] = {}
-    for row in per_character:
+    for row in rows:
       if all(row[k] == v for k, v in point.items()):
         if row["name"] in got:
           raise JaxskelError(f"tune: point {point} matches several grid points of "
@@ -174,7 +176,7 @@ def paired(per_character: list[dict], a: dict, b: dict, *, metric: str = "cd_joi
         got[row["name"]] = float(row[metric])
     return got
 
-  va, vb = pick(a), pick(b)
+  va, vb = pick(a, per_character), pick(b, per_character if other is None else other)
   names = [n for n in va if n in vb]
   if len(names) < 2:
     raise JaxskelError(f"tune: {len(names)} characters at both points; need 2")

@@ -188,6 +188,11 @@ def test_per_character_rows_average_to_the_table_and_pair_up(tiny_model):
         pick(a, metric).mean())
     assert got["se"] == pytest.approx(d.std(ddof=1) / np.sqrt(3))
     assert got["better"] == int(np.sum(d < 0) if metric == "cd_joint" else np.sum(d > 0))
+  # Two models on the same characters: `b` from the other's rows.
+  shifted = [{**r, "cd_joint": r["cd_joint"] + (1.0 if r["name"] == "a" else 0.5)} for r in per]
+  two = tune.paired(per, a, a, other=shifted)
+  assert two["diff"] == pytest.approx(-2.0 / 3) and two["better"] == 3
+  assert two["se"] == pytest.approx(np.std([-1.0, -0.5, -0.5], ddof=1) / np.sqrt(3))
   with pytest.raises(JaxskelError, match="several grid points"):
     tune.paired(per, {"sigma": 1.5}, b)
   with pytest.raises(JaxskelError, match="no grid key"):
