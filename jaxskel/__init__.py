@@ -49,6 +49,8 @@ _LAZY = {
     "MSTConfig": ("jaxskel.mst", "MSTConfig"),
     "evaluate": ("jaxskel.metrics", "evaluate"),
     "mean_table": ("jaxskel.metrics", "mean_table"),
+    "read_per_character": ("jaxskel.tune", "read_per_character"),
+    "paired_difference": ("jaxskel.tune", "paired"),
     "METRIC_COLUMNS": ("jaxskel.metrics", "COLUMNS"),
     "plot_cross_sections": ("jaxskel.plotting", "plot_cross_sections"),
     "plot_probability_sections": ("jaxskel.plotting", "plot_probability_sections"),
