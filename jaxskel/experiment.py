@@ -224,6 +224,11 @@ class TrainConfig:
   control map has another size; more modules): the arrays present in both with the same
   shape are loaded, the others keep their initial values and are listed (default: every
   array of the model must fit, else an error).
+  init_grow: with `init_from` a one-module model and more hourglass modules here, each new
+    module starts as a copy of its module, with zero weights for the inputs it has and the
+    copy lacks (the previous module's two probability maps) and identity projection skips, so
+    the deeper stack starts as the loaded network's exact function (inference mode; training
+    mode differs only by the new skips' batch normalisation).
   resume_from: a checkpoints folder (or a training workdir holding one) to resume from when
   the workdir has none (a run carried across machines in the repository: params, batch
   statistics and optimizer state).
@@ -243,6 +248,7 @@ class TrainConfig:
   val_skeletons: int = 8
   init_from: str = ""
   init_partial: bool = False
+  init_grow: bool = False
   resume_from: str = ""
   stop_after_minutes: float = 0.0
   auto_control_prob: float = 0.0

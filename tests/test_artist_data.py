@@ -438,3 +438,57 @@ def test_position_input_reaches_the_maps_and_warm_starts_exactly(monkeypatch):
   (b, bb), = model.apply(warm.params, warm.batch_stats, x, c, train=False, rng=None, cfg=pos)[0]
   np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-5)
   np.testing.assert_allclose(np.asarray(bb), np.asarray(ab), atol=1e-5)
+
+
+def test_grown_modules_start_as_the_loaded_function(monkeypatch):
+  """`train.init_grow`: a one-module model (random parameters and batch statistics, so that
+  nothing is trivially zero) warm-starts a three-module stack whose last maps equal its own in
+  inference mode (the new modules are widened copies with identity projection skips); a
+  two-module source is refused in one line, and without `grow` the new modules stay fresh."""
+  from types import SimpleNamespace
+
+  import jaxskel.inference as inference
+  from jaxskel.errors import JaxskelError
+  from jaxskel.train import loop
+
+  one = model.ModelConfig(grid=16, num_modules=1, stem_features=4, encoder_features=(4, 6, 8),
+                          position_input=True)
+  three = model.ModelConfig(**{**one.__dict__, "num_modules": 3})
+  p0, s0 = model.init(jax.random.key(0), cfg=one)
+  rng = np.random.default_rng(3)
+  jitter = lambda t, lo: jax.tree.map(
+      lambda a: np.asarray(a) + rng.uniform(lo, 0.3, size=np.shape(a)).astype(np.float32), t)
+  p0, s0 = jitter(p0, -0.3), jitter(s0, 0.05)  # variances stay positive
+  p3, s3 = model.init(jax.random.key(1), cfg=three)
+  st = SimpleNamespace(params=p3, batch_stats=s3,
+                       replace=lambda **kw: SimpleNamespace(**{"params": p3, "batch_stats": s3,
+                                                               **kw}))
+  loaded = SimpleNamespace(params=p0, batch_stats=s0, cfg=one, source="one")
+  monkeypatch.setattr(inference, "load_model", lambda path: loaded)
+  logs = []
+  warm = loop.warm_start(st, "one", log=logs.append, grow=True)
+  assert "copied from module_0" in logs[0]
+  x = jnp.asarray(rng.normal(size=(1, 16, 16, 16, 5)), jnp.float32)
+  c = jnp.full((1,), 0.02)
+  a = model.apply(p0, s0, x, c, train=False, rng=None, cfg=one)[0][-1]
+  b = model.apply(warm.params, warm.batch_stats, x, c, train=False, rng=None, cfg=three)[0]
+  assert len(b) == 3
+  for got, want in zip(b[-1], a):
+    # float32 rounding, and the identity skips' norm x / sqrt(1 + eps): relative 1e-4 of logits
+    # that the jittered weights make as large as ~40
+    scale = float(jnp.max(jnp.abs(want)))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=2e-4 * scale)
+  fresh = model.apply(p3, s3, x, c, train=False, rng=None, cfg=three)[0][-1]
+  assert float(jnp.max(jnp.abs(fresh[0] - a[0]))) > 1e-2  # not equal by construction
+  plain = loop.warm_start(st, "one", log=logs.append)  # without grow: new modules stay fresh
+  assert "new arrays keep their initial values" in logs[-1] and "copied" not in logs[-1]
+  np.testing.assert_array_equal(
+      np.asarray(plain.params["module_1"]["ResBlock_0"]["Conv_0"]["kernel"]),
+      np.asarray(p3["module_1"]["ResBlock_0"]["Conv_0"]["kernel"]))
+  two = model.ModelConfig(**{**one.__dict__, "num_modules": 2})
+  loaded2 = SimpleNamespace(params=model.init(jax.random.key(2), cfg=two)[0],
+                            batch_stats=model.init(jax.random.key(2), cfg=two)[1], cfg=two,
+                            source="two")
+  monkeypatch.setattr(inference, "load_model", lambda path: loaded2)
+  with pytest.raises(JaxskelError, match="growing starts from a one-module model"):
+    loop.warm_start(st, "two", log=logs.append, grow=True)

@@ -77,7 +77,7 @@ def fit(cfg: ExperimentConfig, workdir: str, *, log: Callable[[str], None] | Non
     state = create_state(jax.random.key(cfg.train.seed), cfg=cfg)
     if cfg.train.init_from:
       state = warm_start(state, cfg.train.init_from, log=log,
-                         partial=cfg.train.init_partial)
+                         partial=cfg.train.init_partial, grow=cfg.train.init_grow)
     start = 0
     log(f"starting {cfg.name}: {model.num_params(state.params):,} parameters, "
         f"{jax.device_count()} device(s) ({jax.devices()[0].platform})")
@@ -177,14 +177,71 @@ def _zero_extend(kernel, shape: tuple):
   return out
 
 
+def _module_index(key: tuple) -> int | None:
+  """k of a parameter path under ``module_k`` (an hourglass of the stack), else None."""
+  head = str(key[0])
+  return int(head[7:]) if head.startswith("module_") and head[7:].isdigit() else None
+
+
+def _grown_module_array(source, shape: tuple, leaf: str):
+  """A loaded module's array in a new module's (larger) shape: the loaded values in the
+  leading block, zeros around them (scale and variance 1: a norm over inputs that are zero
+  whatever it does)."""
+  source = np.asarray(source)
+  if source.ndim != len(shape) or any(a > b for a, b in zip(source.shape, shape)):
+    return None
+  fill = 0.0 if source.ndim == 5 else {"scale": 1.0, "var": 1.0}.get(leaf, 0.0)
+  out = np.full(shape, fill, source.dtype)
+  out[tuple(slice(0, n) for n in source.shape)] = source
+  return out
+
+
+def _identity_skip(shape: tuple, leaf: str, dtype):
+  """A projection skip that passes its input through: a 3D kernel with 1 at the centre from
+  input channel i to output channel i; its norm's scale and variance 1, bias and mean 0."""
+  if len(shape) == 5:
+    out = np.zeros(shape, dtype)
+    centre = tuple(n // 2 for n in shape[:3])
+    for i in range(min(shape[3], shape[4])):
+      out[centre + (i, i)] = 1.0
+    return out
+  return np.full(shape, {"scale": 1.0, "var": 1.0}.get(leaf, 0.0), dtype)
+
+
+def _grow_modules(old: dict, new: dict, loaded_modules: int) -> list[str]:
+  """Fills `new` (the loaded model's flat arrays) with the arrays of this model's modules
+  beyond the loaded ones, each copied from the loaded last module (`_grown_module_array`; a
+  projection skip the copy lacks made the identity).  Returns the paths it made."""
+  last = loaded_modules - 1
+  made = []
+  for k, v in old.items():
+    m = _module_index(k)
+    if m is None or m <= last or k in new:
+      continue
+    src = (f"module_{last}",) + tuple(k[1:])
+    shape, leaf = np.shape(v), str(k[-1])
+    if src in new:
+      grown = _grown_module_array(new[src], shape, leaf)
+    elif any(str(part) in ("skip_conv", "skip_bn") for part in k):
+      grown = _identity_skip(shape, leaf, np.asarray(v).dtype)
+    else:
+      grown = None
+    if grown is not None:
+      new[k] = grown
+      made.append("/".join(map(str, k)))
+  return made
+
+
 def warm_start(state: TrainState, path: str, *, log: Callable[[str], None],
-               partial: bool = False) -> TrainState:
+               partial: bool = False, grow: bool = False) -> TrainState:
   """`state` with parameters and batch statistics from a model folder or training workdir
   (``"default"``: the shipped model).  Every array of the loaded model must exist here with
   the same shape (with `partial`, those that do not are skipped); arrays only this model has
   (a layer added to the architecture, e.g. FiLM conditioning) keep their initial values and
   are listed; the stem's kernel of a model with position input, warm-started from one
-  without, gets the loaded weights and zeros for the three position channels."""
+  without, gets the loaded weights and zeros for the three position channels.  `grow`
+  (``train.init_grow``): modules beyond the loaded model's start as copies of its last one
+  (`_grow_modules`), so the deeper stack computes the loaded network's function."""
   from flax import traverse_util
 
   from jaxskel import inference
@@ -195,10 +252,17 @@ def warm_start(state: TrainState, path: str, *, log: Callable[[str], None],
       raise JaxskelError("train.init_from='default': no model ships with this installation")
   loaded = inference.load_model(path)
   out = {}
-  fresh, extended = [], []
+  fresh, extended, grown = [], [], []
   for part in ("params", "batch_stats"):
     old = traverse_util.flatten_dict(jax.device_get(getattr(state, part)) or {})
     new = traverse_util.flatten_dict(jax.device_get(getattr(loaded, part)) or {})
+    if grow:
+      if loaded.cfg.num_modules != 1:
+        # a copy of a later module would read its own module's maps, not the ones it was
+        # trained on: the stack would not start as the loaded function
+        raise JaxskelError(f"train.init_grow: {path!r} has {loaded.cfg.num_modules} modules; "
+                           "growing starts from a one-module model")
+      grown += _grow_modules(old, new, loaded.cfg.num_modules)
     for k in list(new):
       if (k in old and k[0] == "stem_conv" and not loaded.cfg.position_input
           and _grown_inputs(np.shape(new[k]), np.shape(old[k]))):
@@ -216,7 +280,9 @@ def warm_start(state: TrainState, path: str, *, log: Callable[[str], None],
   log(f"warm start from {loaded.source}" + (f"; {len(fresh)} new arrays keep their "
                                             f"initial values ({', '.join(fresh[:4])}...)"
                                             if fresh else "")
-      + (f"; zero-extended to more input channels: {', '.join(extended)}" if extended else ""))
+      + (f"; zero-extended to more input channels: {', '.join(extended)}" if extended else "")
+      + (f"; {len(grown)} arrays of new modules copied from module_{loaded.cfg.num_modules - 1}"
+         if grown else ""))
   # Adam's moments start at zero whatever the parameters, so the fresh state's optimizer
   # state stays valid.
   return state.replace(params=out["params"], batch_stats=out["batch_stats"])
