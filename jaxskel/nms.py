@@ -153,9 +153,8 @@ def refine_peaks(prob: np.ndarray, pos: np.ndarray, *, cfg: NMSConfig = NMSConfi
   maximum on either map, gets 0.  Host NumPy: 7 voxels per peak."""
   p = np.asarray(prob, np.float32)
   pos = np.asarray(pos, np.int64).reshape(-1, 3)
-  d = None if depth is None else np.asarray(depth, np.float32)
-  if cfg.depth_scale > 0 and d is None:
-    raise ValueError("NMSConfig.depth_scale > 0 needs a depth map (voxels inside the shape)")
+  d, sigma, scale, _ = _inputs(p, depth, cfg)  # the σ and depth map soft-NMS used
+  d = np.asarray(d, np.float32)
   shape = np.asarray(p.shape)
   steps = np.concatenate([np.zeros((1, 3), np.int64), np.eye(3, dtype=np.int64),
                           -np.eye(3, dtype=np.int64)])  # centre, +x, +y, +z, -x, -y, -z
@@ -168,8 +167,7 @@ def refine_peaks(prob: np.ndarray, pos: np.ndarray, *, cfg: NMSConfig = NMSConfi
     if k:
       d2 = np.sum((pts[:, None, :] - pos[None, :k, :]).astype(np.float64) ** 2, axis=-1)
       picked = raw * np.prod(1.0 - np.exp(-d2 * inv[None, :k]), axis=1)
-    sj = np.float32(cfg.sigma) if d is None else max(
-        np.float32(cfg.sigma), np.float32(cfg.depth_scale) * d[tuple(c)])
+    sj = max(sigma, scale * d[tuple(c)])
     inv[k] = np.float32(1.0) / (np.float32(2.0) * sj * sj)
     for a in range(3):
       if not 0 < c[a] < shape[a] - 1:

@@ -33,7 +33,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from jaxskel import inference as predict, metrics, postprocess, symmetry
-from jaxskel.errors import JaxskelError
+from jaxskel.errors import InputError, JaxskelError
 from jaxskel.io.meshes import Mesh
 from jaxskel.io.rig import Skeleton
 
@@ -221,8 +221,6 @@ def write_csv(rows: list[dict], path: str | os.PathLike) -> None:
 def read_per_character(path: str | os.PathLike) -> list[dict]:
   """`tune_characters` rows back from the CSV `jaxskel tune --per-character` wrote: numbers
   as floats (granularity ``auto`` kept), ``refine`` as a bool, ``name`` as text."""
-  from jaxskel.errors import InputError
-
   path = os.fspath(path)
   try:
     with open(path, newline="", encoding="utf-8") as f:

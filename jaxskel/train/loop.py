@@ -168,25 +168,17 @@ def _grown_inputs(loaded: tuple, here: tuple) -> bool:
           and loaded[4] == here[4] and here[3] == loaded[3] + 3)
 
 
-def _zero_extend(kernel, shape: tuple):
-  """The loaded kernel with zero weights for the extra input channels: the network then
-  computes what the loaded one did whatever those channels hold."""
-  kernel = np.asarray(kernel)
-  out = np.zeros(shape, kernel.dtype)
-  out[..., :kernel.shape[3], :] = kernel
-  return out
-
-
 def _module_index(key: tuple) -> int | None:
   """k of a parameter path under ``module_k`` (an hourglass of the stack), else None."""
   head = str(key[0])
   return int(head[7:]) if head.startswith("module_") and head[7:].isdigit() else None
 
 
-def _grown_module_array(source, shape: tuple, leaf: str):
-  """A loaded module's array in a new module's (larger) shape: the loaded values in the
-  leading block, zeros around them (scale and variance 1: a norm over inputs that are zero
-  whatever it does)."""
+def _widen(source, shape: tuple, leaf: str):
+  """A loaded array in a larger shape: the loaded values in the leading block, zeros around
+  them (a kernel's weights for extra inputs, so the network computes what the loaded one did
+  whatever those inputs hold; a norm's scale and variance 1 over channels that are zero
+  whatever it does); None when `shape` is not at least as large in every axis."""
   source = np.asarray(source)
   if source.ndim != len(shape) or any(a > b for a, b in zip(source.shape, shape)):
     return None
@@ -210,7 +202,7 @@ def _identity_skip(shape: tuple, leaf: str, dtype):
 
 def _grow_modules(old: dict, new: dict, loaded_modules: int) -> list[str]:
   """Fills `new` (the loaded model's flat arrays) with the arrays of this model's modules
-  beyond the loaded ones, each copied from the loaded last module (`_grown_module_array`; a
+  beyond the loaded ones, each copied from the loaded last module (`_widen`; a
   projection skip the copy lacks made the identity).  Returns the paths it made."""
   last = loaded_modules - 1
   made = []
@@ -221,7 +213,7 @@ def _grow_modules(old: dict, new: dict, loaded_modules: int) -> list[str]:
     src = (f"module_{last}",) + tuple(k[1:])
     shape, leaf = np.shape(v), str(k[-1])
     if src in new:
-      grown = _grown_module_array(new[src], shape, leaf)
+      grown = _widen(new[src], shape, leaf)
     elif any(str(part) in ("skip_conv", "skip_bn") for part in k):
       grown = _identity_skip(shape, leaf, np.asarray(v).dtype)
     else:
@@ -251,22 +243,22 @@ def warm_start(state: TrainState, path: str, *, log: Callable[[str], None],
     if not path:
       raise JaxskelError("train.init_from='default': no model ships with this installation")
   loaded = inference.load_model(path)
+  if grow and loaded.cfg.num_modules != 1:
+    # a copy of a later module would read its own module's maps, not the ones it was trained
+    # on: the stack would not start as the loaded function
+    raise JaxskelError(f"train.init_grow: {path!r} has {loaded.cfg.num_modules} modules; "
+                       "growing starts from a one-module model")
   out = {}
   fresh, extended, grown = [], [], []
   for part in ("params", "batch_stats"):
     old = traverse_util.flatten_dict(jax.device_get(getattr(state, part)) or {})
     new = traverse_util.flatten_dict(jax.device_get(getattr(loaded, part)) or {})
     if grow:
-      if loaded.cfg.num_modules != 1:
-        # a copy of a later module would read its own module's maps, not the ones it was
-        # trained on: the stack would not start as the loaded function
-        raise JaxskelError(f"train.init_grow: {path!r} has {loaded.cfg.num_modules} modules; "
-                           "growing starts from a one-module model")
       grown += _grow_modules(old, new, loaded.cfg.num_modules)
     for k in list(new):
       if (k in old and k[0] == "stem_conv" and not loaded.cfg.position_input
           and _grown_inputs(np.shape(new[k]), np.shape(old[k]))):
-        new[k] = _zero_extend(new[k], np.shape(old[k]))
+        new[k] = _widen(new[k], np.shape(old[k]), str(k[-1]))
         extended.append("/".join(map(str, k)))
     bad = [k for k in new if k not in old or np.shape(new[k]) != np.shape(old[k])]
     if partial:
