@@ -518,14 +518,14 @@ def test_blob_extras_are_unrigged_and_every_joint_stays_inside():
   """Generator 1.2's blob extras (a hat, spikes, cactus arms; `builders.BLOB_EXTRAS`) come at
   about their rates, add no joint (the chain ignores them, as the artists' chains do), reach
   above the top joint (hats, spikes) or out to the sides (cactus arms), and every joint stays
-  inside the closed shells; the root sits near the floor."""
+  inside the closed shells; the floor joint `body` sits near the floor."""
   from jaxskel.data.procedural import builders
 
   traits = [P.sample_traits(s, category="blob") for s in range(60)]
   for name, p in builders.BLOB_EXTRAS.items():
     n = sum(name in t for t in traits)
     assert abs(n - 60 * p) <= 3 * math.sqrt(60 * p * (1 - p)) + 1, (name, n, p)
-  chain = {"body", "head", "head2", "head3", "top"}
+  chain = {"body", "head", "head2", "head3", "top", "mouth"}
   want = {"hat": lambda t: t.get("hat") == "sombrero" and "spikes" not in t,
           "spikes": lambda t: "spikes" in t and "hat" not in t,
           "cactus_arms": lambda t: t.get("cactus_arms") and len(t) == 1,
@@ -538,7 +538,7 @@ def test_blob_extras_are_unrigged_and_every_joint_stays_inside():
     w = P.winding_numbers(P.closed_mesh(ch), sk.joints)
     assert np.all(w > 0.5), (key, w)
     h = V[:, 1].max() - V[:, 1].min()
-    assert sk.joints[sk.index("body"), 1] - V[:, 1].min() < 0.08 * h, key   # root at the floor
+    assert sk.joints[sk.index("body"), 1] - V[:, 1].min() < 0.08 * h, key   # body at the floor
   top = {k: c.skeleton.joints[:, 1].max() for k, c in chars.items()}
   height = {k: c.mesh.vertices[:, 1].max() for k, c in chars.items()}
   for k in ("hat", "spikes"):   # the extra stands above the chain by more than a plain top
@@ -551,3 +551,72 @@ def test_blob_extras_are_unrigged_and_every_joint_stays_inside():
   lab = _labels(hat)
   holding = set().union(*(_components_around(hat, j) for j in hat.skeleton.joints))
   assert len(set(lab) - holding) >= 2, "brim and crown: separate shells without joints"
+
+
+ARTIST_CHAINS = ("AnimMonster_Alien", "AnimMonster_Alien_Tall", "AnimMonster_Cyclops",
+                 "AnimMonster_Demon", "AnimMonster_Ghost", "AnimMonster_GreenDemon",
+                 "AnimMonster_Skull", "AnimMonster_Yeti", "Platformer_Enemy", "Platformer_Skull")
+
+
+def _height_fractions(joints, names, vertices) -> dict[str, float]:
+  lo, h = vertices[:, 1].min(), np.ptp(vertices[:, 1])
+  return {n.lower(): float((j[1] - lo) / h) for n, j in zip(names, joints)}
+
+
+def test_blob_rig_follows_the_artists_chain(train_artist_or_none):
+  """Generator 1.3 rigs blobs as train-artist's AnimMonster and Platformer chains are rigged:
+  the root `head` with `body` below it at the floor, `head2` → `head3` above, all on the
+  axis, and (about half the time) a `mouth` off `body` at the low front.  On plain blobs (no hat
+  or spikes, which add height) each joint's height, as a fraction of the mesh's, lies in the
+  range the artists' ten characters span (read from ../shared where it is there, else the
+  ranges measured from them on 2026-12-24), widened by 0.04; every joint is inside the mesh
+  and carries skin weights.  `blob_rig="floor"` is generator 1.2's chain rooted at the floor."""
+  if train_artist_or_none is not None:
+    spans: dict[str, list[float]] = {}
+    for name in ARTIST_CHAINS:
+      stem = train_artist_or_none / "converted" / f"quaternius_{name}"
+      sk = read_rig_info(f"{stem}_rig.txt").skeleton
+      frac = _height_fractions(sk.joints, sk.names, load_mesh(f"{stem}.obj").vertices)
+      for k in ("body", "head", "head2", "head3", "mouth"):
+        spans.setdefault(k, []).append(frac[k])
+      assert sk.names[sk.root].lower() == "head" and sk.names[sk.parents[sk.index("Body")]] == "Head"
+    ranges = {k: (min(v), max(v)) for k, v in spans.items()}
+  else:
+    ranges = {"body": (0.003, 0.055), "head": (0.242, 0.362), "head2": (0.489, 0.708),
+              "head3": (0.674, 0.969), "mouth": (0.056, 0.15)}
+  parent_of = {"body": "head", "head2": "head", "head3": "head2", "mouth": "body"}
+  mouths = 0
+  for s in range(40):
+    sk = P.sample_skeleton(s, category="blob")
+    assert sk.names[sk.root] == "head", sk.names
+    assert set(sk.names) in ({"head", "body", "head2", "head3"},
+                             {"head", "body", "head2", "head3", "mouth"}), sk.names
+    for child, parent in parent_of.items():
+      if child in sk.names:
+        assert sk.names[sk.parents[sk.index(child)]] == parent
+    axis = [sk.index(k) for k in ("head", "body", "head2", "head3")]
+    np.testing.assert_allclose(sk.joints[axis][:, [0, 2]], 0.0, atol=1e-12)
+    if "mouth" in sk.names:
+      mouths += 1
+      assert sk.joints[sk.index("mouth"), 2] > 0.05          # towards the front (+z)
+  assert 10 <= mouths <= 30, mouths
+  checked = 0
+  for s in range(24):
+    if set(P.sample_traits(s, category="blob")) & {"hat", "spikes"}:
+      continue
+    ch = P.generate(s, category="blob", cfg=TRAIT_CFG)
+    sk, V = ch.skeleton, ch.mesh.vertices
+    for k, f in _height_fractions(sk.joints, sk.names, V).items():
+      lo, hi = ranges[k]
+      assert lo - 0.04 <= f <= hi + 0.04, (s, k, f, ranges[k])
+    assert np.all(P.winding_numbers(P.closed_mesh(ch), sk.joints) > 0.5), s
+    assert np.all(np.asarray(ch.rig.weights).sum(0) > 0), (s, sk.names)
+    checked += 1
+    if checked == 6:
+      break
+  assert checked == 6
+  floor = P.sample_skeleton(0, category="blob", cfg=P.ProceduralConfig(blob_rig="floor"))
+  assert floor.names[floor.root] == "body" and set(floor.names) <= {"body", "head", "head2",
+                                                                     "head3", "top"}
+  with pytest.raises(InputError, match="blob_rig"):
+    P.ProceduralConfig(blob_rig="random")

@@ -485,9 +485,19 @@ BLOB_EXTRAS = dict(hat=0.3, spikes=0.25, cactus_arms=0.2)
 HATS = ("sombrero", "top_hat", "helmet")
 
 
+# The artists' blob chain (generator 1.3, `ProceduralConfig.blob_rig` "artist"), measured on
+# train-artist's AnimMonster and Platformer blobs (templates T6 and T12, 10 characters): the
+# root `head` at 24-36 % of the height, `body` below it at the floor (1-5 %), `head2` at
+# 49-71 % and `head3` at 67-97 %, all on the axis; a `mouth` off `body` at 6-15 %, towards the
+# front (9 of 10 have one; eyebrows, which 7 have, need a face this generator does not model).
+BLOB_CHAIN = dict(body=(0.01, 0.05), head=(0.24, 0.36), head2=(0.49, 0.69), head3=(0.67, 0.95))
+BLOB_MOUTH = dict(p=0.5, height=(0.06, 0.15), front=0.7)
+
+
 def _build_blob(b: _Builder) -> None:
-  """Blobs rigged with a vertical chain of 2-4 joints from the floor up (as several real game
-  characters are), with unrigged feet, arms, ears and (since 1.2) hats, spikes and cactus arms."""
+  """Blobs: 2-4 stacked parts (pear, round, tall, mushroom) with unrigged feet, arms, ears and
+  (since 1.2) hats, spikes and cactus arms, rigged by `b.cfg.blob_rig`: the artists' chain
+  (`BLOB_CHAIN`, since 1.3) or generator 1.2's vertical chain of 2-4 joints from the floor up."""
   n = b.randint(2, 4)
   shape = b.pick(("pear", "round", "tall", "mushroom"))
   b.variant = shape
@@ -498,17 +508,21 @@ def _build_blob(b: _Builder) -> None:
       [b.u(0.9, 1.1) for _ in range(n)])
   edges = np.linspace(0.0, 1.0, n + 1)
   bh = 1.0 / n
-  names = ("body", "head", "head2", "head3")
   depth = b.u(0.75, 1.0)
-  js, prev = [], None
-  for i in range(n):
-    # the root near the floor (the bottom of the first part is 0.22 bh below its edge), as the
-    # artists put it; the others a third into their part
-    prev = b.joint(names[i], prev, (0.0, edges[i] + bh * 0.35 if i else 0.04 - 0.22 * bh, 0.0))
-    js.append(prev)
-    b.ell(prev, (0.0, edges[i] + bh * 0.5, 0.0), (widths[i], bh * 0.72, widths[i] * depth))
-    b._touch(prev, widths[i] * 0.5)
-  b.end("top", js[-1], (0.0, 1.0 - bh * 0.2, 0.0))
+  if b.cfg.blob_rig == "artist":
+    js = _blob_artist_chain(b, n, widths, edges, bh, depth)
+  else:
+    names = ("body", "head", "head2", "head3")
+    js, prev = [], None
+    for i in range(n):
+      # the root near the floor (the bottom of the first part is 0.22 bh below its edge), as
+      # the artists put it; the others a third into their part
+      prev = b.joint(names[i], prev, (0.0, edges[i] + bh * 0.35 if i else 0.04 - 0.22 * bh,
+                                      0.0))
+      js.append(prev)
+      b.ell(prev, (0.0, edges[i] + bh * 0.5, 0.0), (widths[i], bh * 0.72, widths[i] * depth))
+      b._touch(prev, widths[i] * 0.5)
+    b.end("top", js[-1], (0.0, 1.0 - bh * 0.2, 0.0))
   top = js[-1]
   eye_y = 0.55 if n > 2 else 0.6
   owner = js[min(n - 1, int(eye_y / bh))]
@@ -523,9 +537,10 @@ def _build_blob(b: _Builder) -> None:
     b.ell(owner, (0.0, eye_y - 0.12, wy * depth * 0.85), (wy * 0.25, 0.04, wy * 0.2))
   if b.chance(0.5):  # stubby feet, unrigged
     fw = w0 * b.u(0.2, 0.3)
+    base = b.names.index("body")   # the floor joint
 
     def foot(sx: float, tag: str) -> None:
-      b.ell(js[0], (widths[0] * 0.45, fw * 0.45, widths[0] * 0.35), (fw, fw * 0.5, fw * 1.3))
+      b.ell(base, (widths[0] * 0.45, fw * 0.45, widths[0] * 0.35), (fw, fw * 0.5, fw * 1.3))
 
     b.pair(foot)
   extras = _blob_extras(b, js, widths, edges, bh, depth)
@@ -551,9 +566,45 @@ def _build_blob(b: _Builder) -> None:
   b.forward = None
 
 
+def _blob_artist_chain(b: _Builder, n: int, widths, edges, bh: float, depth: float) -> list[int]:
+  """The artists' chain (`BLOB_CHAIN`) on the stacked parts, at fractions of the parts' height;
+  returns each part's owner (the chain joint nearest its centre).  A joint that owns no part
+  owns a pad inside the part at its height, so that every joint carries skin weights."""
+  lo, height = -0.22 * bh, 1.0 + 0.44 * bh
+  frac = {k: b.u(*r) for k, r in BLOB_CHAIN.items()}
+  frac["head3"] = max(frac["head3"], frac["head2"] + 0.12)
+  y = {k: lo + height * f for k, f in frac.items()}
+  head = b.joint("head", None, (0.0, y["head"], 0.0))
+  body = b.joint("body", head, (0.0, y["body"], 0.0))
+  head2 = b.joint("head2", head, (0.0, y["head2"], 0.0))
+  head3 = b.joint("head3", head2, (0.0, y["head3"], 0.0))
+  chain = np.array([body, head, head2, head3])
+  heights = np.array([y["body"], y["head"], y["head2"], y["head3"]])
+  centres = edges[:-1] + bh * 0.5
+  owners = [int(chain[np.argmin(np.abs(heights - c))]) for c in centres]
+  for i in range(n):
+    b.ell(owners[i], (0.0, centres[i], 0.0), (widths[i], bh * 0.72, widths[i] * depth))
+  for j, h in zip(chain, heights):   # a pad for each joint that owns no part
+    if int(j) in owners:
+      continue
+    yc = float(np.clip(h, centres[0] - bh * 0.432, centres[-1] + bh * 0.432))
+    i = int(np.argmin(np.abs(centres - yc)))
+    r = 0.6 * math.sqrt(max(0.1, 1.0 - ((yc - centres[i]) / (bh * 0.72)) ** 2))
+    b.ell(int(j), (0.0, yc, 0.0), (widths[i] * r, bh * 0.25, widths[i] * depth * r))
+  for j, h in zip(chain, heights):
+    b._touch(int(j), 0.5 * float(np.interp(h, centres, widths)))
+  if b.chance(BLOB_MOUTH["p"]):   # a rigged jaw bump at the low front
+    ym = lo + height * b.u(*BLOB_MOUTH["height"])
+    zf = widths[0] * depth * math.sqrt(max(0.05, 1.0 - ((ym - centres[0]) / (bh * 0.72)) ** 2))
+    mouth = b.joint("mouth", body, (0.0, ym, zf * BLOB_MOUTH["front"]))
+    b.ell(mouth, (0.0, ym, zf * 0.92), (widths[0] * 0.45, bh * 0.08, widths[0] * depth * 0.2))
+    b._touch(mouth, widths[0] * 0.15)
+  return owners
+
+
 def _blob_extras(b: _Builder, js: list[int], widths, edges, bh: float, depth: float) -> dict:
   """Hats and spikes (separate closed shells) and cactus arms (blended), all unrigged, owned
-  by the chain joint they sit on; recorded in ``b.traits``.  A fixed number of draws from
+  by the chain joint they sit on (`js`: each part's owner); recorded in ``b.traits``.  A fixed number of draws from
   `b.arng`, so that each extra's presence does not move the others."""
   r = b.arng
   u = r.random(8)

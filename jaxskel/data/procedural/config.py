@@ -6,7 +6,7 @@ import dataclasses
 
 from jaxskel.errors import InputError
 
-GENERATOR_VERSION = "1.2"
+GENERATOR_VERSION = "1.3"
 
 CATEGORIES: tuple[str, ...] = ("humanoid", "biped", "quadruped", "bird", "fish", "snake",
                                "insect", "fantasy", "robot", "blob")
@@ -17,6 +17,11 @@ DEFAULT_CATEGORY_WEIGHTS: tuple[float, ...] = (0.18, 0.14, 0.14, 0.07, 0.07, 0.0
                                                0.09, 0.06)
 
 REMESH_MODES = ("adaptive", "uniform")
+
+# How blobs are rigged (generator 1.3): "artist" is the chain of train-artist's AnimMonster and
+# Platformer blobs (the root a third of the way up, a floor joint below it, two above, an
+# optional mouth); "floor" is generator 1.2's chain of 2-4 joints rooted at the floor.
+BLOB_RIGS = ("artist", "floor")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,6 +48,8 @@ class ProceduralConfig:
   min_radius_cells: parts thinner than this many grid cells are thickened (so marching cubes
     sees them).
   category_weights: probabilities of `CATEGORIES` when no category is given (None: defaults).
+  blob_rig: how blobs are rigged, one of `BLOB_RIGS` ("artist": the artists' chain of
+    generator 1.3; "floor": generator 1.2's).
   """
 
   resolution: int = 144
@@ -58,11 +65,15 @@ class ProceduralConfig:
   max_influences: int = 4
   min_radius_cells: float = 2.0
   category_weights: tuple[float, ...] | None = None
+  blob_rig: str = "artist"
 
   def __post_init__(self):
     if self.remesh not in REMESH_MODES:
       raise InputError(None, f"remesh must be one of {', '.join(REMESH_MODES)}, "
                        f"got {self.remesh!r}")
+    if self.blob_rig not in BLOB_RIGS:
+      raise InputError(None, f"blob_rig must be one of {', '.join(BLOB_RIGS)}, "
+                       f"got {self.blob_rig!r}")
     if not 32 <= self.resolution <= 512:
       raise InputError(None, f"resolution {self.resolution} outside 32..512")
     lo, hi = self.faces
