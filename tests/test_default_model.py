@@ -94,7 +94,7 @@ def test_readme_main_command_writes_a_valid_plausible_rig(tmp_path, monkeypatch,
   # A plausible humanoid skeleton: a sensible joint count and joints near the artist's ones
   # (bounds from the measured result, BUILD_NOTES.md "The shipped default model").
   assert 12 <= sk.num_joints <= 80, sk.num_joints
-  assert m["cd_joint"] < 5.0 and m["cd_joint2bone"] < 3.5, m  # measured: 2.14 and 1.39 (65 joints)
+  assert m["cd_joint"] < 5.0 and m["cd_joint2bone"] < 3.5, m  # measured: 2.04 and 1.30 (61 joints)
   lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
   assert np.all(sk.joints >= lo - 0.02 * (hi - lo).max())
   assert np.all(sk.joints <= hi + 0.02 * (hi - lo).max())

@@ -514,7 +514,7 @@ def test_robot_joints_inside_parts_not_gaps():
     assert not bad, (s, ch.meta["variant"], bad)
 
 
-def test_blob_extras_are_unrigged_and_every_joint_stays_inside():
+def test_blob_extras_are_unrigged_and_every_joint_stays_inside(monkeypatch):
   """Generator 1.2's blob extras (a hat, spikes, cactus arms; `builders.BLOB_EXTRAS`) come at
   about their rates, add no joint (the chain ignores them, as the artists' chains do), reach
   above the top joint (hats, spikes) or out to the sides (cactus arms), and every joint stays
@@ -539,13 +539,21 @@ def test_blob_extras_are_unrigged_and_every_joint_stays_inside():
     assert np.all(w > 0.5), (key, w)
     h = V[:, 1].max() - V[:, 1].min()
     assert sk.joints[sk.index("body"), 1] - V[:, 1].min() < 0.08 * h, key   # body at the floor
-  top = {k: c.skeleton.joints[:, 1].max() for k, c in chars.items()}
-  height = {k: c.mesh.vertices[:, 1].max() for k, c in chars.items()}
-  for k in ("hat", "spikes"):   # the extra stands above the chain by more than a plain top
-    assert (height[k] - top[k]) / height[k] > (height["plain"] - top["plain"]) / height["plain"]
-  arms = chars["cactus_arms"]
-  span = np.ptp(arms.mesh.vertices[:, 0]) / np.ptp(arms.mesh.vertices[:, 1])
-  assert span > 0.9, span
+  # the extra stands above the body: the same seed without extras (they draw from their own
+  # stream, so nothing else moves) has the same skeleton (in x and y, to the meshing's
+  # rounding of the floor: the placement centres the mesh's depth, which a brim moves) and a
+  # lower top or narrower sides
+  for k, axis in (("hat", 1), ("spikes", 1), ("cactus_arms", 0)):
+    monkeypatch.setitem(builders.BLOB_EXTRAS, k, 0.0)
+    bare = P.generate(chars[k].meta["seed"], category="blob", cfg=TRAIT_CFG)
+    monkeypatch.undo()
+    np.testing.assert_allclose(bare.skeleton.joints[:, :2], chars[k].skeleton.joints[:, :2],
+                               atol=5e-3)
+    if axis == 1:   # hats and spikes raise the top
+      gain = chars[k].mesh.vertices[:, 1].max() - bare.mesh.vertices[:, 1].max()
+    else:           # cactus arms widen it
+      gain = np.ptp(chars[k].mesh.vertices[:, 0]) - np.ptp(bare.mesh.vertices[:, 0])
+    assert gain > 0.05 * np.ptp(bare.mesh.vertices[:, 1]), (k, gain)
   # a hat is its own closed shell: components that hold no joint
   hat = chars["hat"]
   lab = _labels(hat)
@@ -569,8 +577,11 @@ def test_blob_rig_follows_the_artists_chain(train_artist_or_none):
   axis, and (about half the time) a `mouth` off `body` at the low front.  On plain blobs (no hat
   or spikes, which add height) each joint's height, as a fraction of the mesh's, lies in the
   range the artists' ten characters span (read from ../shared where it is there, else the
-  ranges measured from them on 2026-12-24), widened by 0.04; every joint is inside the mesh
-  and carries skin weights.  `blob_rig="floor"` is generator 1.2's chain rooted at the floor."""
+  ranges measured from them on 2026-12-24), widened by 0.04, and (1.4) the chain is one
+  template scaled to the body, as the artists' is: head2 and head3 stand at the artists'
+  multiples of the head's height (within 0.1 of their range), with little spread; every
+  joint is inside the mesh and carries skin weights.  `blob_rig="floor"` is generator 1.2's
+  chain rooted at the floor."""
   if train_artist_or_none is not None:
     spans: dict[str, list[float]] = {}
     for name in ARTIST_CHAINS:
@@ -579,11 +590,15 @@ def test_blob_rig_follows_the_artists_chain(train_artist_or_none):
       frac = _height_fractions(sk.joints, sk.names, load_mesh(f"{stem}.obj").vertices)
       for k in ("body", "head", "head2", "head3", "mouth"):
         spans.setdefault(k, []).append(frac[k])
-      assert sk.names[sk.root].lower() == "head" and sk.names[sk.parents[sk.index("Body")]] == "Head"
+      for k in ("head2", "head3"):
+        spans.setdefault(k + "/head", []).append(frac[k] / frac["head"])
+      assert sk.names[sk.root].lower() == "head"
+      assert sk.names[sk.parents[sk.index("Body")]] == "Head"
     ranges = {k: (min(v), max(v)) for k, v in spans.items()}
   else:
     ranges = {"body": (0.003, 0.055), "head": (0.242, 0.362), "head2": (0.489, 0.708),
-              "head3": (0.674, 0.969), "mouth": (0.056, 0.15)}
+              "head3": (0.674, 0.969), "mouth": (0.056, 0.15), "head2/head": (1.92, 2.07),
+              "head3/head": (2.61, 3.04)}
   parent_of = {"body": "head", "head2": "head", "head3": "head2", "mouth": "body"}
   mouths = 0
   for s in range(40):
@@ -600,21 +615,27 @@ def test_blob_rig_follows_the_artists_chain(train_artist_or_none):
       mouths += 1
       assert sk.joints[sk.index("mouth"), 2] > 0.05          # towards the front (+z)
   assert 10 <= mouths <= 30, mouths
-  checked = 0
+  checked, ratios = 0, {"head2/head": [], "head3/head": []}
   for s in range(24):
     if set(P.sample_traits(s, category="blob")) & {"hat", "spikes"}:
       continue
     ch = P.generate(s, category="blob", cfg=TRAIT_CFG)
     sk, V = ch.skeleton, ch.mesh.vertices
-    for k, f in _height_fractions(sk.joints, sk.names, V).items():
+    frac = _height_fractions(sk.joints, sk.names, V)
+    for k, f in frac.items():
       lo, hi = ranges[k]
       assert lo - 0.04 <= f <= hi + 0.04, (s, k, f, ranges[k])
+    for k in ratios:
+      ratios[k].append(frac[k.split("/")[0]] / frac["head"])
     assert np.all(P.winding_numbers(P.closed_mesh(ch), sk.joints) > 0.5), s
     assert np.all(np.asarray(ch.rig.weights).sum(0) > 0), (s, sk.names)
     checked += 1
     if checked == 6:
       break
   assert checked == 6
+  for k, v in ratios.items():
+    lo, hi = ranges[k]
+    assert lo - 0.1 <= min(v) and max(v) <= hi + 0.1 and np.std(v) < 0.05, (k, v, ranges[k])
   floor = P.sample_skeleton(0, category="blob", cfg=P.ProceduralConfig(blob_rig="floor"))
   assert floor.names[floor.root] == "body" and set(floor.names) <= {"body", "head", "head2",
                                                                      "head3", "top"}

@@ -485,19 +485,23 @@ BLOB_EXTRAS = dict(hat=0.3, spikes=0.25, cactus_arms=0.2)
 HATS = ("sombrero", "top_hat", "helmet")
 
 
-# The artists' blob chain (generator 1.3, `ProceduralConfig.blob_rig` "artist"), measured on
+# The artists' blob chain (generator 1.3; 1.4: one template scaled to the body), measured on
 # train-artist's AnimMonster and Platformer blobs (templates T6 and T12, 10 characters): the
-# root `head` at 24-36 % of the height, `body` below it at the floor (1-5 %), `head2` at
-# 49-71 % and `head3` at 67-97 %, all on the axis; a `mouth` off `body` at 6-15 %, towards the
-# front (9 of 10 have one; eyebrows, which 7 have, need a face this generator does not model).
-BLOB_CHAIN = dict(body=(0.01, 0.05), head=(0.24, 0.36), head2=(0.49, 0.69), head3=(0.67, 0.95))
-BLOB_MOUTH = dict(p=0.5, height=(0.06, 0.15), front=0.7)
+# root `head` at 24-36 % of the height, `body` below it at the floor (0-5 %), `head2` at twice
+# and `head3` at 2.8 times the head's height (ratios 1.92-2.07 and 2.61-3.04 over the ten: one
+# rig scaled to each body), all on the axis; a `mouth` off `body` at about a quarter of the
+# head's height, towards the front (9 of 10 have one; eyebrows, which 7 have, need a face this
+# generator does not model).  Heights are multiples of `head`, which is BLOB_SCALE of the
+# stacked body's height (hats, spikes and ears on top add height, as the artists' horns do).
+BLOB_TEMPLATE = dict(body=0.08, head=1.0, head2=2.0, head3=2.8)
+BLOB_SCALE = (0.28, 0.34)
+BLOB_MOUTH = dict(p=0.5, height=0.26, front=0.7)
 
 
 def _build_blob(b: _Builder) -> None:
   """Blobs: 2-4 stacked parts (pear, round, tall, mushroom) with unrigged feet, arms, ears and
   (since 1.2) hats, spikes and cactus arms, rigged by `b.cfg.blob_rig`: the artists' chain
-  (`BLOB_CHAIN`, since 1.3) or generator 1.2's vertical chain of 2-4 joints from the floor up."""
+  (`BLOB_TEMPLATE`, since 1.3) or generator 1.2's vertical chain of 2-4 joints from the floor up."""
   n = b.randint(2, 4)
   shape = b.pick(("pear", "round", "tall", "mushroom"))
   b.variant = shape
@@ -567,13 +571,13 @@ def _build_blob(b: _Builder) -> None:
 
 
 def _blob_artist_chain(b: _Builder, n: int, widths, edges, bh: float, depth: float) -> list[int]:
-  """The artists' chain (`BLOB_CHAIN`) on the stacked parts, at fractions of the parts' height;
-  returns each part's owner (the chain joint nearest its centre).  A joint that owns no part
-  owns a pad inside the part at its height, so that every joint carries skin weights."""
+  """The artists' chain (`BLOB_TEMPLATE` scaled by a draw from `BLOB_SCALE`) on the stacked
+  parts, at fractions of their height; returns each part's owner (the chain joint nearest its
+  centre).  A joint that owns no part owns a pad inside the part at its height, so that every
+  joint carries skin weights."""
   lo, height = -0.22 * bh, 1.0 + 0.44 * bh
-  frac = {k: b.u(*r) for k, r in BLOB_CHAIN.items()}
-  frac["head3"] = max(frac["head3"], frac["head2"] + 0.12)
-  y = {k: lo + height * f for k, f in frac.items()}
+  scale = b.u(*BLOB_SCALE)
+  y = {k: lo + height * min(0.95, scale * f) for k, f in BLOB_TEMPLATE.items()}
   head = b.joint("head", None, (0.0, y["head"], 0.0))
   body = b.joint("body", head, (0.0, y["body"], 0.0))
   head2 = b.joint("head2", head, (0.0, y["head2"], 0.0))
@@ -594,7 +598,7 @@ def _blob_artist_chain(b: _Builder, n: int, widths, edges, bh: float, depth: flo
   for j, h in zip(chain, heights):
     b._touch(int(j), 0.5 * float(np.interp(h, centres, widths)))
   if b.chance(BLOB_MOUTH["p"]):   # a rigged jaw bump at the low front
-    ym = lo + height * b.u(*BLOB_MOUTH["height"])
+    ym = lo + height * scale * BLOB_MOUTH["height"]
     zf = widths[0] * depth * math.sqrt(max(0.05, 1.0 - ((ym - centres[0]) / (bh * 0.72)) ** 2))
     mouth = b.joint("mouth", body, (0.0, ym, zf * BLOB_MOUTH["front"]))
     b.ell(mouth, (0.0, ym, zf * 0.92), (widths[0] * 0.45, bh * 0.08, widths[0] * depth * 0.2))
@@ -604,8 +608,8 @@ def _blob_artist_chain(b: _Builder, n: int, widths, edges, bh: float, depth: flo
 
 def _blob_extras(b: _Builder, js: list[int], widths, edges, bh: float, depth: float) -> dict:
   """Hats and spikes (separate closed shells) and cactus arms (blended), all unrigged, owned
-  by the chain joint they sit on (`js`: each part's owner); recorded in ``b.traits``.  A fixed number of draws from
-  `b.arng`, so that each extra's presence does not move the others."""
+  by the chain joint they sit on (`js`: each part's owner); recorded in ``b.traits``.  A fixed
+  number of draws from `b.arng`, so that each extra's presence does not move the others."""
   r = b.arng
   u = r.random(8)
   n = len(js)

@@ -6,7 +6,7 @@ import dataclasses
 
 from jaxskel.errors import InputError
 
-GENERATOR_VERSION = "1.3"
+GENERATOR_VERSION = "1.4"
 
 CATEGORIES: tuple[str, ...] = ("humanoid", "biped", "quadruped", "bird", "fish", "snake",
                                "insect", "fantasy", "robot", "blob")
