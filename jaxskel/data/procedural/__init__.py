@@ -83,7 +83,7 @@ from jaxskel.data.procedural.generator import (character_name, character_paths, 
 from jaxskel.data.procedural.parts import _signed_volume
 from jaxskel.data.procedural.remesh import _open_edges
 
-__all__ = ["BLOB_RIGS", "CATEGORIES", "DEFAULT_CATEGORY_WEIGHTS", "GENERATOR_VERSION", "REMESH_MODES",
-           "ProceduralConfig", "character_name", "character_paths", "closed_mesh", "derive_seed",
-           "generate", "generate_many", "pick_category", "sample_skeleton", "sample_traits",
-           "winding_numbers", "write_character"]
+__all__ = ["BLOB_RIGS", "CATEGORIES", "DEFAULT_CATEGORY_WEIGHTS", "GENERATOR_VERSION",
+           "REMESH_MODES", "ProceduralConfig", "character_name", "character_paths",
+           "closed_mesh", "derive_seed", "generate", "generate_many", "pick_category",
+           "sample_skeleton", "sample_traits", "winding_numbers", "write_character"]

@@ -18,9 +18,10 @@ DEFAULT_CATEGORY_WEIGHTS: tuple[float, ...] = (0.18, 0.14, 0.14, 0.07, 0.07, 0.0
 
 REMESH_MODES = ("adaptive", "uniform")
 
-# How blobs are rigged (generator 1.3): "artist" is the chain of train-artist's AnimMonster and
-# Platformer blobs (the root a third of the way up, a floor joint below it, two above, an
-# optional mouth); "floor" is generator 1.2's chain of 2-4 joints rooted at the floor.
+# How blobs are rigged (generator 1.3; 1.4 scales one template): "artist" is the chain of
+# train-artist's AnimMonster and Platformer blobs (the root a third of the way up, a floor joint
+# below it, two above at twice and 2.8 times its height, an optional mouth); "floor" is
+# generator 1.2's chain of 2-4 joints rooted at the floor.
 BLOB_RIGS = ("artist", "floor")
 
 
@@ -48,8 +49,8 @@ class ProceduralConfig:
   min_radius_cells: parts thinner than this many grid cells are thickened (so marching cubes
     sees them).
   category_weights: probabilities of `CATEGORIES` when no category is given (None: defaults).
-  blob_rig: how blobs are rigged, one of `BLOB_RIGS` ("artist": the artists' chain of
-    generator 1.3; "floor": generator 1.2's).
+  blob_rig: how blobs are rigged, one of `BLOB_RIGS` ("artist": the artists' chain template
+    of generator 1.4; "floor": generator 1.2's).
   """
 
   resolution: int = 144
