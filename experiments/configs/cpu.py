@@ -22,8 +22,8 @@ training record (what teaches the granularity input):
     jaxskel data build --source makehuman -n 50 --resolution 48 --augment 0 --coarse 1 \
         --workers 2 --out data/mh-48
     jaxskel data build --source procedural --category blob -n 80 --seed 3 --resolution 48 \
-        --augment 1 --coarse 1 --workers 2 --out data/blob2-48  # 2-4-joint vertical chains,
-        # generator 1.2: with hats, spikes and cactus arms (session 12's fourth leg on)
+        --augment 1 --coarse 1 --workers 2 --out data/blob2-48  # hats, spikes and cactus
+        # arms (generator 1.2 on); since 1.4 rigged with the artists' chain template
 
 The granularity enters as a standardised log (``control_encoding="log"``; mean and spread of
 log g over those training records), joints outside the shape are snapped onto it in the targets
@@ -37,8 +37,10 @@ the models of sessions 13 and 14).  The legs of sessions 13 and 14 added ``data/
 ``data/blob3-48``, ``data/zoo3-48`` and ``data/blob4-48`` (seeds 4, 5, 6, 7; commands and
 weights in the shipped card and docs/LOG.md); session 15's three legs added the position input
 (``model.position_input``: the grid's |x|, y, z as three more stem inputs, zero-extended from the
-ninth leg's weights) and raised the procedural share to 3. The run starts from the shipped
-model's parameters (``train.init_from="default"``) and may span machines:
+ninth leg's weights) and raised the procedural share to 3; session 17's legs rebuilt the blob
+sets and the zoo's blobs with generator 1.4 (the shipped card names each dataset). The run
+starts from the shipped model's parameters (``train.init_from="default"``) and may span
+machines:
 ``--cfg.train.resume_from=experiments/state/cpu`` carries it from the committed state.
 
 See BUILD_NOTES.md for the measurements behind the choice and the run that trained the
