@@ -182,7 +182,7 @@ def paired(per_character: list[dict], a: dict, b: dict, *, metric: str = "cd_joi
     raise JaxskelError(f"tune: {len(names)} characters at both points; need 2")
   xa, xb = np.array([va[n] for n in names]), np.array([vb[n] for n in names])
   d = xa - xb
-  lower = metric.startswith("cd_") or metric == "joints"
+  lower = _lower_is_better(metric)
   return {"mean_a": float(xa.mean()), "mean_b": float(xb.mean()), "diff": float(d.mean()),
           "se": float(d.std(ddof=1) / np.sqrt(len(d))),
           "better": int(np.sum(d < 0) if lower else np.sum(d > 0)), "n": len(names)}
@@ -202,8 +202,12 @@ def best_row(rows: list[dict], *, metric: str = "cd_joint",
     if not rows:
       raise JaxskelError(f"tune: no grid point predicts at most {max_joints_ratio:g}× the "
                          "references' joints")
-  lower = metric.startswith("cd_")
-  return (min if lower else max)(rows, key=lambda r: r[metric])
+  return (min if _lower_is_better(metric) else max)(rows, key=lambda r: r[metric])
+
+
+def _lower_is_better(metric: str) -> bool:
+  """Distances (``cd_*``) and joint counts are better lower; match rates, IoU... higher."""
+  return metric.startswith("cd_") or metric == "joints"
 
 
 def write_csv(rows: list[dict], path: str | os.PathLike) -> None:

@@ -182,8 +182,7 @@ def _widen(source, shape: tuple, leaf: str):
   source = np.asarray(source)
   if source.ndim != len(shape) or any(a > b for a, b in zip(source.shape, shape)):
     return None
-  fill = 0.0 if source.ndim == 5 else {"scale": 1.0, "var": 1.0}.get(leaf, 0.0)
-  out = np.full(shape, fill, source.dtype)
+  out = np.full(shape, 0.0 if source.ndim == 5 else _norm_fill(leaf), source.dtype)
   out[tuple(slice(0, n) for n in source.shape)] = source
   return out
 
@@ -197,7 +196,13 @@ def _identity_skip(shape: tuple, leaf: str, dtype):
     for i in range(min(shape[3], shape[4])):
       out[centre + (i, i)] = 1.0
     return out
-  return np.full(shape, {"scale": 1.0, "var": 1.0}.get(leaf, 0.0), dtype)
+  return np.full(shape, _norm_fill(leaf), dtype)
+
+
+def _norm_fill(leaf: str) -> float:
+  """A normalisation array's neutral value: 1 for its scale and variance, 0 for its bias and
+  mean."""
+  return {"scale": 1.0, "var": 1.0}.get(leaf, 0.0)
 
 
 def _grow_modules(old: dict, new: dict, loaded_modules: int) -> list[str]:
